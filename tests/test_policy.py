@@ -1,0 +1,132 @@
+"""VolumeDP assembled: jit, no NaN, shapes, overfitting one batch, and input errors."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from configs.common import model_config
+from vdp_jax.models.policy import VolumeDPPolicy
+
+
+@pytest.fixture(scope="module")
+def tiny():
+  policy = VolumeDPPolicy(model_config("tiny"))
+  params = policy.init(jax.random.key(0))
+  return policy, params
+
+
+def test_loss_and_sampling_shapes_and_finite(tiny):
+  policy, params = tiny
+  batch = policy.fake_batch(batch_size=2)
+  policy.check_obs(batch)
+  loss, metrics = jax.jit(policy.compute_loss)(params, batch, jax.random.key(1))
+  assert np.isfinite(float(loss))
+  assert set(metrics) >= {"diffusion_loss", "aux_loss", "aux_mask_fraction"}
+  assert float(metrics["aux_loss"]) > 0
+  assert 0 < float(metrics["aux_mask_fraction"]) < 1
+  c = policy.config
+  for sampler, steps in (("ddpm", None), ("ddim", 5)):
+    actions = policy.sample_actions(params, batch, jax.random.key(2), num_steps=steps, sampler=sampler)
+    assert actions.shape == (2, c.action_horizon, c.action_dim)
+    assert np.all(np.isfinite(np.asarray(actions)))
+    # Clipped samples in normalised space stay inside the (identity) action range.
+    assert np.all(np.abs(np.asarray(actions)) <= 1.0 + 1e-5)
+  weights = policy.token_weights(params, batch)
+  assert weights.shape == (2, c.tokens.num_tokens) + tuple(c.volume.grid_shape)
+  np.testing.assert_allclose(np.asarray(weights).reshape(2, c.tokens.num_tokens, -1).sum(-1), 1.0, rtol=1e-4)
+
+
+def test_norm_stats_map_actions_into_env_units():
+  c = model_config("tiny")
+  stats = {
+    "action": {"min": np.full(7, -0.05), "max": np.full(7, 0.05)},
+    "state": {"min": np.full(8, -1.0), "max": np.full(8, 1.0)},
+  }
+  policy = VolumeDPPolicy(c, norm_stats=stats)
+  params = policy.init(jax.random.key(0))
+  obs = policy.fake_obs(batch_size=1)
+  actions = np.asarray(policy.sample_actions(params, obs, jax.random.key(3), num_steps=4, sampler="ddim"))
+  assert np.all(np.abs(actions) <= 0.05 + 1e-6)
+
+
+def test_tiny_model_overfits_one_batch(tiny):
+  """The diffusion loss on one fixed batch falls by >= 90% in 300 steps (issue 2's 'must show').
+
+  The fixed batch is 4 observations/action chunks, each with 8 fixed (noise, diffusion step)
+  draws: with fresh noise every step, epsilon prediction at small k needs x0 to ~1e-2, which
+  takes thousands of steps; a fixed set of draws isolates "can every part of the model learn".
+  """
+  policy, params = tiny
+  batch = jax.tree.map(jnp.asarray, policy.fake_batch(batch_size=4, seed=3))
+  tx = optax.adamw(3e-3, weight_decay=0.0)
+  opt_state = tx.init(params)
+  eval_keys = jax.random.split(jax.random.key(7), 8)
+
+  @jax.jit
+  def eval_loss(p):
+    losses = jax.vmap(lambda k: policy.compute_loss(p, batch, k)[1]["diffusion_loss"])(eval_keys)
+    return losses.mean()
+
+  @jax.jit
+  def train(p, s):
+    def step(carry, i):
+      p, s = carry
+      grads = jax.grad(lambda q: policy.compute_loss(q, batch, eval_keys[i % 8])[0])(p)
+      updates, s = tx.update(grads, s, p)
+      return (optax.apply_updates(p, updates), s), None
+
+    (p, s), _ = jax.lax.scan(step, (p, s), jnp.arange(300))
+    return p, s
+
+  before = float(eval_loss(params))
+  trained, _ = train(params, opt_state)
+  after = float(eval_loss(trained))
+  assert before > 0.5, before  # eps ~ N(0, 1): an untrained model's MSE is about 1
+  assert after < 0.1 * before, (before, after)
+
+
+def test_wrong_camera_matrix_shape_is_named(tiny):
+  policy, _ = tiny
+  obs = policy.fake_obs(batch_size=1)
+  obs["intrinsics"] = obs["intrinsics"][..., :2, :]
+  with pytest.raises(ValueError, match="intrinsics"):
+    policy.check_obs(obs)
+
+
+def test_non_finite_intrinsics_is_named(tiny):
+  policy, _ = tiny
+  obs = policy.fake_obs(batch_size=1)
+  obs["intrinsics"] = obs["intrinsics"].copy()
+  obs["intrinsics"][0, 0, 0, 0, 0] = np.nan
+  with pytest.raises(ValueError, match="intrinsics"):
+    policy.check_obs(obs)
+
+
+def test_bounds_min_not_below_max_rejected():
+  c = model_config("tiny")
+  c.volume.bounds = ((0.0, -0.3, 0.8), (0.0, 0.3, 1.2))  # x: min == max
+  with pytest.raises(ValueError, match="bounds"):
+    VolumeDPPolicy(c)
+
+
+def test_unexpected_image_size_is_named(tiny):
+  policy, params = tiny
+  c = policy.config
+  obs = policy.fake_obs(batch_size=1)
+  obs["images"] = np.zeros((1, c.obs_horizon, c.num_cameras, 40, 32, 3), np.uint8)
+  with pytest.raises(ValueError, match="image_hw"):
+    policy.sample_actions(params, obs, jax.random.key(0))
+  with pytest.raises(ValueError, match="image_hw|images"):
+    policy.check_obs(obs)
+
+
+def test_paper_config_builds_abstractly():
+  """The paper configuration (40^3 voxels, C=32, N=200, width 512, 256x256, 2 frames) builds."""
+  c = model_config("paper")
+  policy = VolumeDPPolicy(c)
+  shapes = jax.eval_shape(policy.init, jax.random.key(0))
+  n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
+  assert n_params > 1_000_000
+  assert c.volume.grid_shape == (40, 40, 40) and c.tokens.num_tokens == 200 and c.decoder.width == 512

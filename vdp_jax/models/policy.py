@@ -76,6 +76,7 @@ class VolumeDPModel(nn.Module):
       num_layers=c.volume.num_layers,
       ffn_dim=c.volume.ffn_dim,
       remat=c.volume.remat,
+      attention_batch_chunk=c.volume.attention_batch_chunk,
       dtype=dtype,
     )
     self.token_learner = tokens_lib.SpatialTokenLearner(

@@ -3,7 +3,7 @@
 # This is the README's test command and exactly what .ci/run calls.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash launch/install.sh "text,data,dev"
+bash launch/install.sh "text,data,sim,dev"
 export JAX_PLATFORMS=cpu
 set +e
 .venv/bin/python -m pytest -q "$@"

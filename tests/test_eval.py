@@ -1,0 +1,139 @@
+"""Closed-loop evaluator: expert near 100%, random near 0% through the same jitted path;
+bad policy output stops with a clear message; report, GIF and plot are written."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+# The simulation extra (pyproject [sim]: mujoco, mujoco-mjx, brax, imageio, matplotlib).
+import mujoco.mjx  # noqa: E402, F401  (sim extra: fail, not skip, when missing)
+import brax.envs  # noqa: E402, F401
+
+from vdp_jax import envs, evaluate  # noqa: E402
+from vdp_jax.eval import (
+  EvalConfig,
+  ExpertPolicy,
+  PolicyOutputError,  # noqa: E402
+  RandomPolicy,
+  artifacts,
+  make_evaluator,
+  summarize,
+  wilson_interval,
+)
+
+HW = (32, 32)
+TEXT_DIM = 4
+# Less XLA optimisation: MJX programs compile ~25% faster on CPU, run a little slower.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+@pytest.fixture(scope="module")
+def env():
+  return envs.make("poke_cube", image_hw=HW)
+
+
+class _ExpertRandomNaN:
+  """Episode 0: the scripted expert; episode 1: random actions; episode 2: random with NaN.
+
+  One compiled evaluator covers the expert (must succeed), the random policy (must fail) and a
+  policy emitting NaN (must be flagged, not counted as a failure), all through the same path.
+  """
+
+  privileged = True
+
+  def __init__(self, env, horizon):
+    self.expert = ExpertPolicy(env, horizon)
+    self.random = RandomPolicy(env, horizon)
+
+  def sample_actions(self, params, obs, rng, env_state=None):
+    expert = self.expert.sample_actions(params, obs, rng, env_state=env_state)
+    random = self.random.sample_actions(params, obs, rng)
+    actions = jnp.where(jnp.arange(3)[:, None, None] == 0, expert, random)
+    return actions.at[2].set(jnp.nan)
+
+
+def test_expert_random_and_nan_policies_through_one_evaluator(env, tmp_path):
+  config = EvalConfig(num_episodes=3, horizon=16, execute=8, seed=5, video_episodes=2)
+  run = make_evaluator(
+    env, _ExpertRandomNaN(env, config.horizon), config, text_dim=TEXT_DIM, compiler_options=FAST_COMPILE
+  )
+  results = jax.device_get(run(None, jnp.zeros(TEXT_DIM)))
+  assert results["success"].tolist()[:2] == [True, False]  # expert solves, random does not
+  assert results["bad_action"].tolist() == [False, False, True]
+  assert not results["nan"].any()
+  with pytest.raises(PolicyOutputError, match=r"non-finite actions in episodes \[2\]"):
+    summarize(env, results, config, "mixed")
+  # Without the NaN episode the report is well formed: expert 1 of 2 = 50% with a Wilson CI.
+  clean = {k: (v[:2] if k != "frames" and k != "initial_frame" else v) for k, v in results.items()}
+  report = summarize(env, clean, dataclasses.replace(config, num_episodes=2), "expert_random")
+  assert report["success_rate"] == 0.5 and report["errors"] == []
+  assert report["lengths"][1] == env.episode_length and 1 <= report["lengths"][0] < env.episode_length
+  frames = np.asarray(results["frames"])
+  assert frames.shape == (env.episode_length, 2, *HW, 3) and frames.dtype == np.uint8
+  artifacts.write_report(report, tmp_path / "r.json")
+  artifacts.write_video(frames[:5], tmp_path / "r.gif")
+  artifacts.write_plot([report], tmp_path / "r.png")
+  assert json.loads((tmp_path / "r.json").read_text())["success_rate"] == 0.5
+  assert (tmp_path / "r.gif").stat().st_size > 0 and (tmp_path / "r.png").stat().st_size > 0
+
+
+def test_nan_physics_is_reported_as_error(env):
+  results = {
+    "success": np.array([True, False]),
+    "first_success": np.array([10, -1]),
+    "nan": np.array([False, True]),
+    "bad_action": np.array([False, False]),
+  }
+  report = summarize(env, results, EvalConfig(num_episodes=2), "x")
+  assert report["success_rate"] == 1.0  # the blown-up episode is excluded, not a failure
+  assert "non-finite physics in episodes [1]" in report["errors"][0]
+
+
+class _WrongShape:
+  privileged = False
+
+  def sample_actions(self, params, obs, rng):
+    return jnp.zeros((obs["state"].shape[0], 16, 6))
+
+
+def test_wrong_policy_shape_is_rejected(env):
+  config = EvalConfig(num_episodes=2)
+  run = make_evaluator(env, _WrongShape(), config, text_dim=TEXT_DIM)
+  with pytest.raises(PolicyOutputError, match=r"shape \(2, 16, 6\); expected \(B=2, horizon=16, 7\)"):
+    run(None, jnp.zeros(TEXT_DIM))
+  with pytest.raises(ValueError, match="execute <= horizon"):
+    make_evaluator(env, _WrongShape(), EvalConfig(horizon=4, execute=8))
+
+
+def test_policy_observation_layout(env):
+  seen = {}
+
+  class Probe:
+    privileged = False
+
+    def sample_actions(self, params, obs, rng):
+      seen.update({k: (v.shape, v.dtype) for k, v in obs.items()})
+      return jnp.zeros((obs["state"].shape[0], 16, 7))
+
+  run = make_evaluator(env, Probe(), EvalConfig(num_episodes=2, num_frames=2), text_dim=TEXT_DIM)
+  jax.eval_shape(run, None, jnp.zeros(TEXT_DIM))
+  assert seen["images"] == ((2, 2, 1, *HW, 3), jnp.uint8)
+  assert seen["intrinsics"][0] == (2, 2, 1, 3, 3) and seen["extrinsics"][0] == (2, 2, 1, 4, 4)
+  assert seen["state"][0] == (2, 2, 8) and seen["language_embedding"][0] == (2, TEXT_DIM)
+
+
+def test_wilson_interval_reference_values():
+  # Reference: statsmodels proportion_confint(8, 10, method="wilson") = (0.4902, 0.9433).
+  low, high = wilson_interval(8, 10)
+  assert abs(low - 0.4902) < 1e-3 and abs(high - 0.9433) < 1e-3
+  low, high = wilson_interval(0, 20)
+  assert low == 0.0 and abs(high - 0.1611) < 1e-3
+
+
+def test_build_policy_rejects_bad_spec(env):
+  with pytest.raises(ValueError, match="module:function"):
+    evaluate.build_policy("nonsense", env, EvalConfig(), 4)

@@ -1,0 +1,95 @@
+"""Perturbations for robustness evaluation (in the spirit of LIBERO-Plus), one config field each.
+
+All perturbations are sampled per episode at ``reset`` from the episode's rng (so a batch of
+episodes sees a batch of different perturbations), except image noise, drawn per frame.
+Defaults are all zero: the nominal task. Units: metres, radians, colours in [0, 1].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+
+from vdp_jax.envs import rotations
+
+
+@dataclasses.dataclass(frozen=True)
+class Perturbation:
+  """Perturbation magnitudes (uniform in [-x, x] unless said otherwise).
+
+  Attributes:
+    camera_pos: camera centre shift per axis (m), every camera, in its own frame.
+    camera_rot: camera rotation per axis (rad), in its own frame.
+    robot_init: initial TCP position noise per axis (m), on top of the task's own.
+    light_dir: tilt of the key light direction per axis (rad).
+    light_scale: relative change of light intensity (diffuse and ambient scaled by 1 +- x).
+    object_color: per-channel change of the task objects' colours.
+    table_rgb: replaces the table colour when set (r, g, b).
+    table_color: per-channel change of the table colour.
+    image_noise: std of Gaussian pixel noise (colour units), per frame.
+    layout_shift: fixed (dx, dy) shift of every object's sampled position (m).
+    layout_noise: extra uniform noise per axis on object x, y positions (m).
+  """
+
+  camera_pos: float = 0.0
+  camera_rot: float = 0.0
+  robot_init: float = 0.0
+  light_dir: float = 0.0
+  light_scale: float = 0.0
+  object_color: float = 0.0
+  table_rgb: Optional[tuple[float, float, float]] = None
+  table_color: float = 0.0
+  image_noise: float = 0.0
+  layout_shift: tuple[float, float] = (0.0, 0.0)
+  layout_noise: float = 0.0
+
+  @classmethod
+  def from_dict(cls, values: dict) -> "Perturbation":
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+      raise ValueError(f"perturbation: unknown field(s) {unknown}; known: {sorted(names)}")
+    fixed = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    return cls(**fixed)
+
+
+def camera_deltas(rng: jax.Array, p: Perturbation, num_cameras: int) -> jax.Array:
+  """Per-camera rigid offsets (Ncam, 4, 4) in camera coordinates: E' = delta @ E."""
+  k_rot, k_pos = jax.random.split(rng)
+  aa = jax.random.uniform(k_rot, (num_cameras, 3), minval=-1.0, maxval=1.0) * p.camera_rot
+  shift = jax.random.uniform(k_pos, (num_cameras, 3), minval=-1.0, maxval=1.0) * p.camera_pos
+  rot = rotations.quat_to_mat(rotations.axis_angle_to_quat(aa))
+  top = jnp.concatenate([rot, shift[..., None]], axis=-1)
+  bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0]), (num_cameras, 1, 4))
+  return jnp.concatenate([top, bottom], axis=-2)
+
+
+def light(rng: jax.Array, p: Perturbation, base_dir: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Perturbed light direction (3,) and intensity scale ()."""
+  k_dir, k_scale = jax.random.split(rng)
+  aa = jax.random.uniform(k_dir, (3,), minval=-1.0, maxval=1.0) * p.light_dir
+  direction = rotations.quat_to_mat(rotations.axis_angle_to_quat(aa)) @ base_dir
+  scale = 1.0 + jax.random.uniform(k_scale, (), minval=-1.0, maxval=1.0) * p.light_scale
+  return direction, scale
+
+
+def colors(
+  rng: jax.Array, p: Perturbation, base_rgb: jax.Array, object_mask: jax.Array, table_index: int
+) -> jax.Array:
+  """Per-geom colours (ngeom, 3) after object and table colour changes."""
+  k_obj, k_table = jax.random.split(rng)
+  jitter = jax.random.uniform(k_obj, base_rgb.shape, minval=-1.0, maxval=1.0) * p.object_color
+  rgb = base_rgb + jnp.where(object_mask[:, None], jitter, 0.0)
+  table = jnp.asarray(p.table_rgb, jnp.float32) if p.table_rgb is not None else base_rgb[table_index]
+  table = table + jax.random.uniform(k_table, (3,), minval=-1.0, maxval=1.0) * p.table_color
+  rgb = rgb.at[table_index].set(table)
+  return jnp.clip(rgb, 0.0, 1.0)
+
+
+def layout_offset(rng: jax.Array, p: Perturbation) -> jax.Array:
+  """(2,) xy offset applied to every object of one episode."""
+  noise = jax.random.uniform(rng, (2,), minval=-1.0, maxval=1.0) * p.layout_noise
+  return jnp.asarray(p.layout_shift, jnp.float32) + noise

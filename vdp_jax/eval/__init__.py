@@ -1,0 +1,23 @@
+"""Batched closed-loop evaluation in the MJX tasks (see ``rollout``) and its artifacts."""
+
+from vdp_jax.eval.rollout import (
+  EvalConfig,
+  ExpertPolicy,
+  PolicyOutputError,
+  RandomPolicy,
+  make_evaluator,
+  policy_observation,
+  summarize,
+  wilson_interval,
+)
+
+__all__ = [
+  "EvalConfig",
+  "ExpertPolicy",
+  "PolicyOutputError",
+  "RandomPolicy",
+  "make_evaluator",
+  "policy_observation",
+  "summarize",
+  "wilson_interval",
+]

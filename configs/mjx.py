@@ -1,0 +1,77 @@
+r"""VolumeDP on the embedded MJX tabletop tasks (vdp_jax.envs), the project's default end to end.
+
+The five task families mirror the paper's ManiSkill table (Sec. IV-A): demonstrations come from
+the scripted experts (`python -m vdp_jax.collect`), and training evaluates the policy in batched
+closed loop in the same MJX scenes (`config.eval`).
+
+    python -m vdp_jax.collect --task=poke_cube --episodes=150 --dst=data/rlds/poke_cube --image_size=96
+    python -m vdp_jax.train --config=configs/mjx.py:poke_cube --workdir=runs/mjx_poke_cube
+    python -m vdp_jax.train --config=configs/mjx.py:poke_cube,quickstart --workdir=runs/quickstart
+
+Variants: poke_cube, place_sphere, hook_cube, stack_pyramid, insert_peg; ',tiny' / ',runlocal'
+as in the other configs, and ',quickstart' (a small model trained on CPU in minutes; see
+launch/quickstart.sh).
+"""
+
+import ml_collections
+
+from configs import common
+
+# The MJX scenes share one table-top layout (vdp_jax/envs/base.py TabletopEnv.volume_bounds):
+# the reachable TCP box of the gripper (x 0.15-0.85, y +-0.35, z up to 0.40) extended 2 cm below
+# the table surface so objects resting on it are inside the volume.
+BOUNDS = ((0.15, -0.35, -0.02), (0.85, 0.35, 0.40))
+# Task -> cameras (the env's default: a wrist camera where the paper's ManiSkill task has one).
+TASKS = {
+  "poke_cube": ("front",),
+  "place_sphere": ("front",),
+  "hook_cube": ("front", "wrist"),
+  "stack_pyramid": ("front", "wrist"),
+  "insert_peg": ("front", "wrist"),
+}
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+  """Locked config for `arg` = '<task>[,tiny|,runlocal|,quickstart]'."""
+  parts = [p.strip() for p in (arg or "").split(",") if p.strip()]
+  quickstart = "quickstart" in parts
+  task, flags = common.parse_variant(",".join(p for p in parts if p != "quickstart"), set(TASKS))
+  cameras = TASKS[task]
+  c = common.train_config("tiny" if ("tiny" in flags or quickstart) else "paper")
+  c.name = f"mjx_{task}"
+  c.model.num_cameras = len(cameras)
+  c.model.volume.bounds = BOUNDS
+  c.data.paths = (f"data/rlds/{task}",)
+  c.data.cameras = cameras
+  c.batch_size = 64
+  c.total_steps = 30_000
+  c.checkpoint.every = 2000
+  c.eval.task = task
+  c.eval.every = 5000
+  c.eval.episodes = 32
+  c.checkpoint.best_metric = f"eval/{task}/success_rate"
+  c.checkpoint.best_mode = "max"
+  if quickstart:
+    # Small enough for a 2-core CPU: 64x64 images, a 10^3 volume, a 4-block decoder.
+    c.model.image_hw = (64, 64)
+    c.model.volume.grid_shape = (10, 10, 10)
+    c.model.tokens.num_tokens = 16
+    c.model.decoder.width = 128
+    c.model.decoder.depth = 4
+    c.model.diffusion.num_train_steps = 100
+    c.batch_size = 16
+    c.total_steps = 2000
+    c.optim.lr = 3e-4
+    c.optim.warmup_steps = 100
+    c.data.num_workers = 2
+    c.data.augment = "shift"
+    c.data.shift_pad = 4
+    c.log_every = 50
+    c.checkpoint.every = 500
+    c.eval.every = 1000
+    c.eval.episodes = 16
+    c.eval.videos = 4
+  if "runlocal" in flags:
+    common.apply_runlocal(c)
+  c.lock()
+  return c

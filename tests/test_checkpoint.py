@@ -1,0 +1,189 @@
+"""vdp_jax.checkpoint: retention, SIGKILL during a save, SIGTERM. (load_policy: test_train.)"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+import test_train_utils as tu
+
+from vdp_jax import checkpoint
+
+# Runs `python -m vdp_jax.train` with two test hooks installed from outside the package:
+# VDP_TEST_HANG_STEP makes orbax's final rename of that step hang (after every file of the step
+# was written into its temporary directory), so the parent can SIGKILL the run mid-save;
+# VDP_TEST_SLOW_STEPS slows each step's host work so the parent can SIGTERM a running loop.
+WRAPPER = r"""
+import os, sys, time
+from orbax.checkpoint._src.path import atomicity
+from vdp_jax import train, trainer
+
+hang = os.environ.get("VDP_TEST_HANG_STEP")
+marker = os.environ["VDP_TEST_MARKER"]
+original_finalize = atomicity.AtomicRenameTemporaryPath.finalize
+
+async def finalize(self, *args, **kwargs):
+  if self.get_final().name == hang:
+    open(marker, "w").close()
+    time.sleep(600)
+  return await original_finalize(self, *args, **kwargs)
+
+atomicity.AtomicRenameTemporaryPath.finalize = finalize
+if os.environ.get("VDP_TEST_SLOW_STEPS"):
+  original_check = trainer.check_finite
+
+  def slow_check(*args, **kwargs):
+    open(marker, "a").close()
+    time.sleep(float(os.environ["VDP_TEST_SLOW_STEPS"]))
+    return original_check(*args, **kwargs)
+
+  trainer.check_finite = slow_check
+from absl import app
+train._define_flags()
+app.run(train.main, argv=["vdp_jax.train"] + sys.argv[1:])
+"""
+
+
+@pytest.fixture(scope="session")
+def micro(tmp_path_factory):
+  base = tmp_path_factory.getbasetemp()
+  data = tu.write_dataset(str(base))
+  return {"data": data, "config": tu.write_config(str(base), data), "cache": str(base / "jax_cache")}
+
+
+def _start(micro, workdir, marker, **hooks):
+  env = tu.child_env(micro["cache"])
+  env["VDP_TEST_MARKER"] = str(marker)
+  env.update({k: str(v) for k, v in hooks.items()})
+  return subprocess.Popen(
+    [sys.executable, "-c", WRAPPER, f"--config={micro['config']}", f"--workdir={workdir}"],
+    cwd=tu.ROOT,
+    env=env,
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+  )
+
+
+def _wait_for(path, proc, timeout=240):
+  deadline = time.time() + timeout
+  while not os.path.exists(path):
+    if proc.poll() is not None:
+      out, err = proc.communicate()
+      raise AssertionError(
+        f"child exited (rc {proc.returncode}) before {path}:\n{out[-2000:]}\n{err[-4000:]}"
+      )
+    if time.time() > deadline:
+      proc.kill()
+      raise AssertionError(f"timed out waiting for {path}")
+    time.sleep(0.05)
+
+
+def _state(workdir, step):
+  return ocp.StandardCheckpointer().restore(os.path.join(workdir, "checkpoints", str(step), "state"))
+
+
+def test_sigkill_during_a_save_then_sigterm_then_resume(micro, tmp_path):
+  """A preempted life: killed mid-save at step 4, resumed and stopped by SIGTERM, resumed again."""
+  run = tmp_path / "run"
+  proc = _start(micro, run, tmp_path / "hung", VDP_TEST_HANG_STEP=4)
+  _wait_for(tmp_path / "hung", proc)
+  os.kill(proc.pid, signal.SIGKILL)
+  proc.communicate()
+  assert proc.returncode == -signal.SIGKILL
+  entries = os.listdir(run / "checkpoints")
+  assert "2" in entries and "4" not in entries  # step 4 was written but never committed
+  assert any(".orbax-checkpoint-tmp" in e for e in entries), entries
+
+  # Resume: from step 2, not from the half-saved 4; SIGTERM during step 3 saves 3 and exits 0.
+  marker = tmp_path / "running"
+  proc = _start(micro, run, marker, VDP_TEST_SLOW_STEPS=1.5)
+  _wait_for(marker, proc)
+  proc.send_signal(signal.SIGTERM)
+  out, err = proc.communicate(timeout=240)
+  assert proc.returncode == 0, err[-4000:]
+  assert "resumed from" in err and "at step 2" in err
+  final = json.loads(out.strip().splitlines()[-1])
+  assert final["stopped"] == f"signal {int(signal.SIGTERM)}" and final["step"] == 3, final
+  entries = sorted(os.listdir(run / "checkpoints"))
+  assert entries == ["2", "3"], entries  # the stale temporary directory was removed
+  assert int(_state(run, 3)["step"]) == 3
+
+  resumed = subprocess.run(
+    tu.train_command(micro["config"], str(run)),
+    cwd=tu.ROOT,
+    env=tu.child_env(micro["cache"]),
+    capture_output=True,
+    check=False,
+    text=True,
+    timeout=300,
+  )
+  assert resumed.returncode == 0, resumed.stderr[-4000:]
+  assert "at step 3" in resumed.stderr
+  assert json.loads(resumed.stdout.strip().splitlines()[-1])["step"] == 4
+  state = _state(run, 4)
+  assert int(state["step"]) == 4
+  assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(state["params"]))
+
+
+def _tiny_config():
+  c = ml_collections.ConfigDict({"name": "unit", "model": {"width": 3}})
+  c.lock()
+  return c
+
+
+def test_keeps_last_n_and_best(tmp_path):
+  ckpt = checkpoint.Checkpointer(
+    tmp_path / "ckpt",
+    every=1,
+    keep=2,
+    keep_best=1,
+    best_metric="train/loss",
+    best_mode="min",
+    async_save=True,
+  )
+  losses = {1: 0.9, 2: 0.1, 3: 0.5, 4: 0.7, 5: 0.6, 6: 0.8}
+  for step, loss in losses.items():
+    state = {"w": jnp.full((3,), float(step)), "step": jnp.asarray(step)}
+    assert ckpt.save(
+      step, state, _tiny_config(), {"action": {"min": [0.0], "max": [1.0]}}, {"train/loss": loss}
+    )
+  assert not ckpt.save(6, {"w": jnp.zeros(3), "step": jnp.asarray(6)}, _tiny_config(), None)  # exists
+  ckpt.wait()
+  assert ckpt.all_steps() == [2, 5, 6]  # the best (lowest loss) plus the last two
+  abstract = {"w": jax.ShapeDtypeStruct((3,), jnp.float32), "step": jax.ShapeDtypeStruct((), jnp.int32)}
+  state, config, stats = ckpt.restore(abstract, 2)
+  np.testing.assert_array_equal(state["w"], np.full(3, 2.0))
+  assert config["model"]["width"] == 3 and stats["action"]["max"] == [1.0]
+  ckpt.close()
+
+  best_max = checkpoint.Checkpointer(
+    tmp_path / "max", every=1, keep=1, keep_best=1, best_metric="eval/sr", best_mode="max", async_save=False
+  )
+  for step, rate in {1: 0.2, 2: 0.9, 3: 0.1}.items():
+    best_max.save(step, {"w": jnp.zeros(1)}, _tiny_config(), None, {"eval/sr": rate})
+  assert best_max.all_steps() == [2, 3]
+  best_max.close()
+
+
+def test_maybe_save_period_and_bad_arguments(tmp_path):
+  ckpt = checkpoint.Checkpointer(tmp_path / "c", every=3, keep=5, keep_best=0, async_save=False)
+  saved = [s for s in range(1, 8) if ckpt.maybe_save(s, {"w": jnp.zeros(1)}, _tiny_config(), None)]
+  assert saved == [3, 6]
+  ckpt.close()
+  with pytest.raises(ValueError, match="best_mode"):
+    checkpoint.Checkpointer(tmp_path / "d", best_mode="lowest")
+  with pytest.raises(ValueError, match="every >= 1"):
+    checkpoint.Checkpointer(tmp_path / "e", every=0)
+  with pytest.raises(FileNotFoundError, match="no checkpoint"):
+    checkpoint.read_config(tmp_path / "empty")

@@ -388,11 +388,14 @@ class VolumeDPPolicy:
     c = self.config.diffusion
     return self._sample(params, obs, rng, num_steps or c.num_inference_steps, sampler or c.sampler)
 
-  def token_weights(self, params, obs: Mapping[str, jax.Array]) -> jax.Array:
-    """Spatial-token weights (B, N, X, Y, Z) for the picture of paper Fig. 4."""
-    self._check_static(obs)
-    obs = {k: obs[k] for k in OBS_KEYS}
-    _, weights, _ = jax.jit(
-      lambda p, o: self.model.apply({"params": p}, o, self._state_in(o), method=VolumeDPModel.encode)
-    )(params, obs)
+  @functools.partial(jax.jit, static_argnames=("self",))
+  def _token_weights(self, params, obs):
+    _, weights, _ = self.model.apply(
+      {"params": params}, obs, self._state_in(obs), method=VolumeDPModel.encode
+    )
     return weights
+
+  def token_weights(self, params, obs: Mapping[str, jax.Array]) -> jax.Array:
+    """Spatial-token weights (B, N, X, Y, Z) for the picture of paper Fig. 4 (compiled once)."""
+    self._check_static(obs)
+    return self._token_weights(params, {k: obs[k] for k in OBS_KEYS})

@@ -39,7 +39,8 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
   c.volume.ffn_dim = 64
   c.volume.remat = False  # recompute each volume layer in the backward pass (pays with >= 2 layers)
   # Sample the deformable attention this many batch elements at a time (None: whole batch).
-  # Measured on one H100 at batch 64: 8 saves ~10 GiB of activations for ~4% step time.
+  # Trades memory for time; e.g. 8 at batch 64 (one ad-hoc H100 run of the volume encoder alone:
+  # ~10 GiB less for ~4% more time; not yet a bench/ figure).
   c.volume.attention_batch_chunk = ml_collections.FieldReference(None, field_type=int)
 
   c.tokens = ml_collections.ConfigDict()

@@ -65,6 +65,43 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
 
   c.dtype = "float32"  # compute dtype; "bfloat16" keeps float32 master weights
 
+  # Which policy `vdp_jax.models.methods.make_policy` builds from this config (issue 6):
+  # "volumedp" (the paper), "diffusion_policy" (Chi et al.: ResNet-18 GN + spatial softmax, U-Net-1D
+  # with FiLM), "dit_block_policy" (Dasari et al.: image tokens, transformer encoder, DiT decoder)
+  # or "bc" (deterministic regression of the action chunk on the VolumeDP encoder).
+  c.method = "volumedp"
+  # Ablations of the paper's Table IV, all on the VolumeDP code path (defaults = the full model).
+  c.ablation = ml_collections.ConfigDict()
+  # (b) "image": the 2D feature maps, not the volume, go into the same token generator (same N).
+  c.ablation.representation = "volume"  # "volume" | "image"
+  # (c) "random": N voxels drawn at random; (d) "coarse": every voxel of a coarsened grid
+  # (ablation.coarse_grid); (e) "depth": the N voxels holding the most points of the unprojected
+  # ground-truth depth (policy observation key "depth" (B, T, Ncam, H, W) metres, stacked from
+  # depth_<cam>); "learned": the token learner (Sec. III-B).
+  c.ablation.token_selection = "learned"  # "learned" | "random" | "coarse" | "depth"
+  c.ablation.coarse_grid = (10, 10, 10)  # must divide volume.grid_shape (e.g. (3, 3, 3) for 6^3)
+  c.ablation.random_seed = 0  # seed of the fixed random voxel set of "random"
+  # (g) "concat": all tokens concatenated into one conditioning vector of a single-token decoder;
+  # (h) "conv": 3D convolutions compress the volume into one token (text and proprio folded into
+  # it as in "concat"); "multi_token": the paper.
+  c.ablation.conditioning = "multi_token"  # "multi_token" | "concat" | "conv"
+  # (f) no auxiliary supervision is tokens.aux_weight = 0.
+  # Baselines (vdp_jax/models/methods.py), at Diffusion Policy's image-config sizes. U-Net-1D of
+  # method "diffusion_policy"; its step embedding: 256 as in DP's ConditionalUnet1D default and
+  # robomimic / DROID (DP's hybrid image yaml uses 128).
+  c.unet = ml_collections.ConfigDict()
+  c.unet.down_dims = (512, 1024, 2048)  # action_horizon must be a multiple of 2 ** (levels - 1)
+  c.unet.kernel_size = 5
+  c.unet.n_groups = 8
+  c.unet.step_embed_dim = 256
+  # 2D image encoders of both baselines: ResNet-18 GN (backbone.width) at the full stride 32;
+  # Diffusion Policy: spatial softmax keypoints -> feature_dim per camera; DiT-Block Policy: one
+  # token per feature-map cell, projected to decoder.width (the reference's token_dim = hidden_dim).
+  c.image_encoder = ml_collections.ConfigDict()
+  c.image_encoder.output_stride = 32
+  c.image_encoder.spatial_softmax_keypoints = 32
+  c.image_encoder.feature_dim = 64
+
   if size == "paper":
     pass
   elif size == "tiny":
@@ -72,6 +109,7 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
     c.backbone.channels = 16
     c.backbone.width = 16
     c.volume.grid_shape = (6, 6, 6)
+    c.ablation.coarse_grid = (3, 3, 3)
     c.volume.num_heads = 2
     c.volume.num_points = 2
     c.volume.ffn_dim = 32
@@ -82,6 +120,11 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
     c.decoder.num_heads = 4
     c.decoder.mlp_ratio = 2
     c.action_horizon = 8
+    c.unet.down_dims = (16, 32, 64)
+    c.unet.step_embed_dim = 16
+    c.image_encoder.output_stride = 8  # 4x4 maps of 32x32 images (stride 32 would leave 1x1)
+    c.image_encoder.spatial_softmax_keypoints = 8
+    c.image_encoder.feature_dim = 16
   else:
     raise ValueError(f"model_config: unknown size {size!r}; expected 'paper' or 'tiny'")
   return c

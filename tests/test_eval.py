@@ -137,3 +137,46 @@ def test_wilson_interval_reference_values():
 def test_build_policy_rejects_bad_spec(env):
   with pytest.raises(ValueError, match="module:function"):
     evaluate.build_policy("nonsense", env, EvalConfig(), 4)
+
+
+def test_evaluate_serves_a_checkpoint_beside_the_random_baseline(tmp_path, capsys):
+  """`python -m vdp_jax.evaluate --checkpoint=DIR --baselines=random`: the policy class, sizes,
+  cameras and normalisation come from the checkpoint alone; both policies run on the same seeds
+  and write their reports, GIFs and one plot; --require_better_than gives exit status 1 when the
+  (untrained) policy does not beat random."""
+  from configs import mjx
+  from vdp_jax import checkpoint, sharding, trainer
+  from vdp_jax.models import methods
+
+  config = mjx.get_config("poke_cube,tiny")
+  with config.unlocked():
+    config.data.paths = ("",)  # no dataset on disk: the instruction is embedded from the task text
+  stats = {
+    "action": {"min": [-0.02] * 3 + [0.0, 0.0, -0.15, 1.0], "max": [0.02] * 3 + [0.0, 0.0, 0.15, 1.0]},
+    "state": {"min": [0.0] * 8, "max": [1.0] * 8},
+  }
+  policy = methods.make_policy(config.model, norm_stats=stats)
+  tx, _ = trainer.make_optimizer(config)
+  state, _ = trainer.init_train_state(
+    policy, tx, sharding.make_mesh(jax.local_devices()[:1]), jax.random.key(0), config
+  )
+  ckpt = checkpoint.Checkpointer(str(tmp_path / "ckpt"), keep_best=0, async_save=False)
+  ckpt.save(3, state, config, stats, {"train/loss": 1.0})
+  ckpt.close()
+
+  out = tmp_path / "eval"
+  args = ["--checkpoint", str(tmp_path / "ckpt"), "--baselines=random", "--episodes=2", "--episode_length=6"]
+  status = evaluate.main(args + ["--out", str(out), "--require_better_than=random"])
+  printed = capsys.readouterr()
+  rates = json.loads(printed.out.strip().splitlines()[-1])
+  assert set(rates) == {"volumedp", "random"}
+  assert status == (0 if rates["volumedp"] > rates["random"] else 1)
+  for name in ("volumedp", "random"):
+    report = json.loads((out / f"poke_cube_{name}.json").read_text())
+    assert (
+      report["episodes"] == 2 and report["seed"] == 0 and report["horizon"] == config.model.action_horizon
+    )
+    assert (out / f"poke_cube_{name}.gif").stat().st_size > 0
+  assert (out / "summary.png").stat().st_size > 0
+  with pytest.raises(FileNotFoundError, match="no such directory"):
+    evaluate.main(["--checkpoint", str(tmp_path / "missing")])

@@ -51,6 +51,33 @@ def test_norm_stats_map_actions_into_env_units():
   assert np.all(np.abs(actions) <= 0.05 + 1e-6)
 
 
+def test_constant_action_dimensions_come_out_constant():
+  """A yaw-only expert never rolls or pitches and never opens the gripper: whatever an
+  (untrained) denoiser predicts on those dimensions, the executed action must be that constant
+  (with a +-1 half-range it was up to 1 rad of roll per step)."""
+  c = model_config("tiny")
+  low = np.array([-0.02, -0.02, -0.02, 0.0, 0.0, -0.15, 1.0])
+  high = np.array([0.02, 0.02, 0.02, 0.0, 0.0, 0.15, 1.0])
+  stats = {"action": {"min": low, "max": high}, "state": {"min": np.full(8, -1.0), "max": np.full(8, 1.0)}}
+  policy = VolumeDPPolicy(c, norm_stats=stats)
+  params = policy.init(jax.random.key(0))
+  actions = np.asarray(
+    policy.sample_actions(
+      params, policy.fake_obs(batch_size=2), jax.random.key(1), num_steps=3, sampler="ddim"
+    )
+  )
+  np.testing.assert_allclose(
+    actions[..., [3, 4, 6]], np.broadcast_to([0.0, 0.0, 1.0], actions[..., :3].shape), atol=0
+  )
+  assert np.ptp(actions[..., 5]) > 1e-3  # the varying dimensions still vary
+  # Training targets: the constant dimensions normalise to exactly 0.
+  from vdp_jax.data import transforms
+
+  target = transforms.normalize(low, stats["action"], constant_halfwidth=0.0)
+  np.testing.assert_array_equal(target[[3, 4, 6]], 0.0)
+  np.testing.assert_allclose(target[[0, 5]], -1.0, atol=1e-6)
+
+
 def test_tiny_model_overfits_one_batch(tiny):
   """The diffusion loss on one fixed batch falls by >= 90% in 300 steps (issue 2's 'must show').
 

@@ -11,7 +11,12 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from vdp_jax.ops.sampling import bilinear_sample, bilinear_sample_batched
+from vdp_jax.ops.sampling import (
+  bilinear_sample,
+  bilinear_sample_batched,
+  bilinear_sample_batched_stacked,
+  corner_stacked_table,
+)
 
 # Tests call jitted versions: one compilation per shape instead of one per primitive.
 sample = jax.jit(bilinear_sample)
@@ -251,3 +256,99 @@ def test_batched_points_never_read_another_map():
 def test_bad_shapes_raise(fn, features, uv, pattern):
   with pytest.raises(ValueError, match=pattern):
     jax.jit(fn)(features, uv)
+
+
+# --------------------------------------------------------------------------- corner-stacked variant
+
+stacked = jax.jit(bilinear_sample_batched_stacked, static_argnames="custom_gradient")
+
+
+def test_corner_stacked_table_hand_computed():
+  # 2 x 2 map, f[i, j] = 10 i + j + 1; cell (i, j) holds P[i, j], P[i, j+1], P[i+1, j], P[i+1, j+1]
+  # of the zero-padded map P, P[i + 1, j + 1] = f[i, j].
+  f = jnp.asarray([[[1.0], [2.0]], [[11.0], [12.0]]])[None]
+  table = np.asarray(corner_stacked_table(f))
+  assert table.shape == (1, 3, 3, 4)
+  np.testing.assert_array_equal(table[0, 0, 0], [0, 0, 0, 1])
+  np.testing.assert_array_equal(table[0, 1, 1], [1, 2, 11, 12])
+  np.testing.assert_array_equal(table[0, 1, 2], [2, 0, 12, 0])
+  np.testing.assert_array_equal(table[0, 2, 0], [0, 11, 0, 0])
+  np.testing.assert_array_equal(table[0, 2, 2], [12, 0, 0, 0])
+
+
+@pytest.mark.parametrize("custom_gradient", [True, False])
+def test_stacked_agrees_with_reference_float64(x64, custom_gradient):
+  del x64
+  rng = np.random.default_rng(6)
+  features = rng.normal(size=(2, 5, 7, 3))
+  uv = np.stack([_random_uv(rng, (4, 9), 5, 7) for _ in range(2)])
+  out = stacked(jnp.asarray(features), jnp.asarray(uv), custom_gradient=custom_gradient)
+  assert out.dtype == jnp.float64 and out.shape == (2, 4, 9, 3)
+  expected = np.stack([reference_bilinear(features[b], uv[b]) for b in range(2)])
+  np.testing.assert_allclose(np.asarray(out), expected, atol=1e-12)
+
+
+def test_stacked_equals_current_float32_and_bfloat16():
+  rng = np.random.default_rng(7)
+  features = rng.normal(size=(3, 4, 6, 8)).astype(np.float32)
+  uv = np.stack([_random_uv(rng, (25,), 4, 6) for _ in range(3)]).astype(np.float32)
+  for dtype in (jnp.float32, jnp.bfloat16):
+    f = jnp.asarray(features, dtype)
+    current = sample_batched(f, uv)
+    for custom_gradient in (True, False):
+      out = stacked(f, uv, custom_gradient=custom_gradient)
+      assert out.dtype == dtype
+      # Same corners, weights and float32 summation order: equal up to float32 rounding.
+      np.testing.assert_allclose(
+        np.asarray(out.astype(jnp.float32)), np.asarray(current.astype(jnp.float32)), rtol=1e-6, atol=1e-6
+      )
+
+
+def test_stacked_gradients_check_grads_float64(x64):
+  del x64
+  rng = np.random.default_rng(8)
+  features = jnp.asarray(rng.normal(size=(2, 3, 4, 2)))
+  uv = jnp.asarray(np.stack([_off_grid_uv(rng, (2, 5), 3, 4) for _ in range(2)]))
+  custom = lambda f, p: stacked(f, p, custom_gradient=True)
+  check_grads(custom, (features, uv), order=1, modes=["rev"])
+  autodiff = lambda f, p: stacked(f, p, custom_gradient=False)
+  check_grads(autodiff, (features, uv), order=1, modes=["fwd", "rev"])
+
+
+def test_stacked_custom_vjp_equals_autodiff_of_current():
+  # Includes points on pixel centres and edges (floor kinks: both take the one-sided slope of
+  # the floor's right piece), far outside and huge.
+  rng = np.random.default_rng(9)
+  features = rng.normal(size=(2, 4, 5, 6)).astype(np.float32)
+  uv = np.stack([_random_uv(rng, (30,), 4, 5) for _ in range(2)]).astype(np.float32)
+  uv[1, -3:] = [[1e9, 2.0], [-3e38, 3e38], [2.0, -1e9]]
+  cotangent = rng.normal(size=(2, 30, 6)).astype(np.float32)
+
+  def grads(fn, f, g=cotangent):
+    return jax.jit(lambda f, p, g: jax.vjp(fn, f, p)[1](g.astype(f.dtype)))(f, uv, jnp.asarray(g))
+
+  want_f, want_uv = grads(bilinear_sample_batched, jnp.asarray(features))
+  got_f, got_uv = grads(bilinear_sample_batched_stacked, jnp.asarray(features))
+  np.testing.assert_allclose(np.asarray(got_f), np.asarray(want_f), rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(got_uv), np.asarray(want_uv), rtol=1e-5, atol=1e-5)
+  assert np.all(np.isfinite(np.asarray(got_uv)))
+  np.testing.assert_array_equal(np.asarray(got_uv[1, -3:]), 0.0)
+  # bfloat16 maps: the feature gradient is accumulated in float32 and rounded once, so it is the
+  # float32 gradient of the (exactly representable) bf16 values, within one bf16 rounding.
+  bf16 = jnp.asarray(features, jnp.bfloat16)
+  g_bf16 = jnp.asarray(cotangent, jnp.bfloat16)
+  want_f, want_uv = grads(bilinear_sample_batched, bf16.astype(jnp.float32), g_bf16.astype(jnp.float32))
+  got_f, got_uv = grads(bilinear_sample_batched_stacked, bf16, g_bf16)
+  assert got_f.dtype == jnp.bfloat16 and got_uv.dtype == jnp.float32
+  np.testing.assert_allclose(np.asarray(got_f.astype(jnp.float32)), np.asarray(want_f), rtol=2**-8, atol=1e-6)
+  # Both runs see the same bf16-rounded cotangent; only the summation order differs.
+  np.testing.assert_allclose(np.asarray(got_uv), np.asarray(want_uv), rtol=1e-5, atol=1e-4)
+
+
+def test_stacked_bad_shapes_raise():
+  with pytest.raises(ValueError, match=r"features must have shape \(B, H, W, C\); got shape \(4, 5, 2\)"):
+    bilinear_sample_batched_stacked(jnp.zeros((4, 5, 2)), jnp.zeros((4, 3, 2)))
+  with pytest.raises(
+    ValueError, match=r"uv must have shape \(B, \.\.\., 2\) with B = 2.*got shape \(3, 6, 2\)"
+  ):
+    bilinear_sample_batched_stacked(jnp.zeros((2, 4, 5, 2)), jnp.zeros((3, 6, 2)))

@@ -172,7 +172,9 @@ def read_config(
 
 
 def load_policy(directory: str | os.PathLike, step: int | None = None, use_ema: bool = True):
-  """A serving policy from a checkpoint directory alone: (VolumeDPPolicy, params, config).
+  """A serving policy from a checkpoint directory alone: (policy, params, config).
+
+  The policy class follows the saved ``config.model.method`` (VolumeDP or a baseline).
 
   Args:
     directory: `<workdir>/checkpoints` (or a directory of orbax steps like it).
@@ -181,10 +183,10 @@ def load_policy(directory: str | os.PathLike, step: int | None = None, use_ema: 
   """
   from vdp_jax import sharding as sharding_lib  # pylint: disable=import-outside-toplevel
   from vdp_jax import trainer  # pylint: disable=import-outside-toplevel
-  from vdp_jax.models import policy as policy_lib  # pylint: disable=import-outside-toplevel
+  from vdp_jax.models import methods  # pylint: disable=import-outside-toplevel
 
   config, norm_stats, step = read_config(directory, step)
-  policy = policy_lib.VolumeDPPolicy(config.model, norm_stats=norm_stats or None)
+  policy = methods.make_policy(config.model, norm_stats=norm_stats or None)
   tx, _ = trainer.make_optimizer(config)
   mesh = sharding_lib.make_mesh(jax.local_devices()[:1])
   with config.unlocked():

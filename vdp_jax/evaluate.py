@@ -1,26 +1,34 @@
 """Evaluate a policy in the MJX tasks: batched closed-loop rollouts with action chunking.
 
+    python -m vdp_jax.evaluate --checkpoint=runs/quickstart/train/checkpoints --baselines=random
     python -m vdp_jax.evaluate --task=poke_cube --policy=expert --episodes=64 --out=/tmp/eval
-    python -m vdp_jax.evaluate --task=poke_cube --policy=random --episodes=64 --out=/tmp/eval
     python -m vdp_jax.evaluate --task=poke_cube --policy=my_pkg.my_mod:load --episodes=64 ...
 
-``--policy=module:function`` imports ``function(env, config) -> (policy, params,
-language_embedding (D,))`` for a learned policy (any object with ``sample_actions``). Writes
-``<out>/<task>_<policy>.json`` (success rate with a 95% Wilson interval, episode lengths),
-``<task>_<policy>.gif`` (a few rollouts) and ``summary.png``. Exit status 2 if any episode
-had non-finite physics (reported as an error, not counted as a failure).
+``--checkpoint`` serves a trained policy from its checkpoint directory alone
+(`checkpoint.load_policy`: weights, config and normalisation statistics); the task, image size,
+cameras, observation history and chunk length come from the saved config unless a flag names
+them. ``--policy=module:function`` imports ``function(env, config) -> (policy, params,
+language_embedding (D,))`` for any object with ``sample_actions``. ``--baselines=random,expert``
+runs those through the same rollout program on the same reset seeds, so the numbers compare.
+
+Writes ``<out>/<task>_<policy>.json`` (success rate with a 95% Wilson interval, episode
+lengths), ``<task>_<policy>.gif`` (a few rollouts) and ``summary.png`` (all policies). Exit
+status 2 if any episode had non-finite physics (reported as an error, not counted as a
+failure); 1 if ``--require_better_than=<baseline>`` and the policy's success rate is not above it.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import os
 import sys
 import time
 from typing import Any
 
 import jax.numpy as jnp
+import numpy as np
 
 from vdp_jax import envs
 from vdp_jax.eval import artifacts, rollout
@@ -38,6 +46,82 @@ def build_policy(spec: str, env: envs.TabletopEnv, config: rollout.EvalConfig, t
   return getattr(importlib.import_module(module), func)(env, config)
 
 
+class _FixedSampler:
+  """A trained policy with the sampler and step count fixed (rollout calls sample_actions(p, obs, rng))."""
+
+  def __init__(self, policy, num_steps: int, sampler: str):
+    self.policy, self.num_steps, self.sampler = policy, num_steps, sampler
+
+  def sample_actions(self, params, obs, rng):
+    return self.policy.sample_actions(params, obs, rng, num_steps=self.num_steps, sampler=self.sampler)
+
+
+def instruction_embedding(config, env: envs.TabletopEnv) -> np.ndarray:
+  """The (D,) instruction embedding the policy was trained with.
+
+  Taken from the first training dataset when it is still on disk (the same text encoder by
+  construction); otherwise the task's instruction is embedded with the default frozen encoder.
+  """
+  from vdp_jax.data import rlds  # pylint: disable=import-outside-toplevel
+
+  path = next((p for p in config.data.paths if p), "")
+  if path and os.path.isdir(path):
+    return np.asarray(rlds.RLDSDataset(path).raw(0)["steps"]["language_embedding"][0], np.float32)
+  return np.asarray(rlds.default_embed_fn()([env.instruction]), np.float32)[0]
+
+
+def load_checkpoint_policy(directory: str, args: argparse.Namespace):
+  """(env, policy with fixed sampler, params, text embedding, EvalConfig) from a checkpoint dir."""
+  from vdp_jax import checkpoint  # pylint: disable=import-outside-toplevel
+
+  if not os.path.isdir(directory):
+    raise FileNotFoundError(f"--checkpoint {directory!r}: no such directory (expected <workdir>/checkpoints)")
+  policy, params, config = checkpoint.load_policy(directory, step=args.step)
+  task = args.task or config.eval.task
+  if not task:
+    raise ValueError(f"--checkpoint {directory!r}: the saved config has no eval.task; pass --task")
+  size = args.image_size
+  image_hw = (size, size) if size else tuple(config.model.image_hw)
+  if tuple(image_hw) != tuple(config.model.image_hw):
+    raise ValueError(
+      f"--image_size {size}: the policy in {directory} was trained on {tuple(config.model.image_hw)} images"
+    )
+  env = envs.make(
+    task, image_hw=image_hw, wrist_camera=config.model.num_cameras > 1, episode_length=args.episode_length
+  )
+  eval_config = rollout.EvalConfig(
+    num_episodes=args.episodes,
+    horizon=config.model.action_horizon,
+    execute=args.execute or config.eval.replan_every,
+    num_frames=config.model.obs_horizon,
+    seed=args.seed,
+  )
+  sampler = _FixedSampler(
+    policy, args.num_inference_steps or config.eval.num_inference_steps, args.sampler or config.eval.sampler
+  )
+  return env, sampler, params, instruction_embedding(config, env), eval_config
+
+
+def run_policies(env, named_policies, config: rollout.EvalConfig, text, out_dir: str | None):
+  """Rolls out each (name, policy, params) on the same reset seeds; returns their reports."""
+  text = jnp.asarray(text, jnp.float32)
+  reports = []
+  for name, policy, params in named_policies:
+    run = rollout.make_evaluator(env, policy, config, text_dim=int(text.shape[-1]))
+    t0 = time.time()
+    results = run(params, text)
+    report = rollout.summarize(env, results, config, name)
+    report["seconds"] = time.time() - t0
+    reports.append(report)
+    if out_dir:
+      os.makedirs(out_dir, exist_ok=True)
+      artifacts.write_report(report, os.path.join(out_dir, f"{env.name}_{name}.json"))
+      artifacts.write_video(results["frames"], os.path.join(out_dir, f"{env.name}_{name}.gif"))
+  if out_dir:
+    artifacts.write_plot(reports, os.path.join(out_dir, "summary.png"))
+  return reports
+
+
 def evaluate(
   task: str,
   policy_spec: str,
@@ -47,52 +131,86 @@ def evaluate(
   text_dim: int = 384,
   env_fields: dict | None = None,
 ) -> dict[str, Any]:
+  """One policy spec ('expert' | 'random' | 'module:function') on one task; returns its report."""
   env = envs.make(task, image_hw=(image_size, image_size), **(env_fields or {}))
   policy, params, text = build_policy(policy_spec, env, config, text_dim)
-  text = jnp.asarray(text, jnp.float32)
-  run = rollout.make_evaluator(env, policy, config, text_dim=int(text.shape[-1]))
-  t0 = time.time()
-  results = run(params, text)
   name = policy_spec.replace(":", "_").replace(".", "_")
-  report = rollout.summarize(env, results, config, name)
-  report["seconds"] = time.time() - t0
-  if out_dir:
-    os.makedirs(out_dir, exist_ok=True)
-    artifacts.write_report(report, os.path.join(out_dir, f"{task}_{name}.json"))
-    artifacts.write_video(results["frames"], os.path.join(out_dir, f"{task}_{name}.gif"))
-    artifacts.write_plot([report], os.path.join(out_dir, "summary.png"))
-  return report
+  return run_policies(env, [(name, policy, params)], config, text, out_dir)[0]
 
 
 def main(argv: list[str] | None = None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--task", default="poke_cube", choices=envs.TASKS)
-  parser.add_argument("--policy", default="expert")
+  parser.add_argument("--checkpoint", default=None, help="<workdir>/checkpoints of a training run")
+  parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+  parser.add_argument(
+    "--task", default=None, choices=envs.TASKS, help="default: the checkpoint's, else poke_cube"
+  )
+  parser.add_argument(
+    "--policy", default="expert", help="without --checkpoint: expert | random | module:function"
+  )
+  parser.add_argument("--baselines", default="", help="comma list of expert,random run on the same seeds")
   parser.add_argument("--episodes", type=int, default=16)
-  parser.add_argument("--horizon", type=int, default=16)
-  parser.add_argument("--execute", type=int, default=8)
-  parser.add_argument("--num_frames", type=int, default=2)
-  parser.add_argument("--image_size", type=int, default=128)
+  parser.add_argument("--horizon", type=int, default=16, help="without --checkpoint (else the model's)")
+  parser.add_argument("--execute", type=int, default=None, help="actions run per chunk (default 8 / config)")
+  parser.add_argument("--num_frames", type=int, default=2, help="without --checkpoint (else the model's)")
+  parser.add_argument("--image_size", type=int, default=None, help="default 128 / the checkpoint's")
+  parser.add_argument("--num_inference_steps", type=int, default=None, help="default: config.eval's")
+  parser.add_argument("--sampler", default=None, choices=("ddpm", "ddim"), help="default: config.eval's")
+  parser.add_argument("--episode_length", type=int, default=None, help="control steps (default: the task's)")
   parser.add_argument("--seed", type=int, default=0)
-  parser.add_argument("--out", default=None, help="directory for report, GIF and plot")
+  parser.add_argument("--out", default=None, help="directory for reports, GIFs and the plot")
+  parser.add_argument(
+    "--require_better_than", default=None, help="exit 1 unless the policy beats this baseline's success rate"
+  )
   args = parser.parse_args(argv)
-  config = rollout.EvalConfig(
-    num_episodes=args.episodes,
-    horizon=args.horizon,
-    execute=args.execute,
-    num_frames=args.num_frames,
-    seed=args.seed,
-  )
-  report = evaluate(args.task, args.policy, config, args.out, args.image_size)
-  lo, hi = report["success_ci95"]
-  print(
-    f"{report['task']} / {report['policy']}: success {report['success_rate']:.3f} "
-    f"[{lo:.3f}, {hi:.3f}] over {report['episodes']} episodes, mean length "
-    f"{report['mean_length']:.1f}, {report['seconds']:.1f}s"
-  )
-  for err in report["errors"]:
+  baselines = [b for b in args.baselines.split(",") if b]
+  for b in baselines + ([args.require_better_than] if args.require_better_than else []):
+    if b not in ("expert", "random"):
+      raise SystemExit(f"--baselines / --require_better_than: expected expert or random, got {b!r}")
+  if args.require_better_than and args.require_better_than not in baselines:
+    baselines.append(args.require_better_than)
+
+  if args.checkpoint:
+    env, policy, params, text, config = load_checkpoint_policy(args.checkpoint, args)
+    named = [("volumedp", policy, params)]
+  else:
+    config = rollout.EvalConfig(
+      num_episodes=args.episodes,
+      horizon=args.horizon,
+      execute=args.execute or 8,
+      num_frames=args.num_frames,
+      seed=args.seed,
+    )
+    size = args.image_size or 128
+    env = envs.make(args.task or "poke_cube", image_hw=(size, size), episode_length=args.episode_length)
+    policy, params, text = build_policy(args.policy, env, config, 384)
+    named = [(args.policy.replace(":", "_").replace(".", "_"), policy, params)]
+  named += [(b, build_policy(b, env, config, int(np.shape(text)[-1]))[0], None) for b in baselines]
+
+  reports = run_policies(env, named, config, text, args.out)
+  for report in reports:
+    lo, hi = report["success_ci95"]
+    print(
+      f"{report['task']} / {report['policy']}: success rate {report['success_rate']:.3f} "
+      f"(95% CI [{lo:.3f}, {hi:.3f}]) over {report['episodes']} episodes, mean length "
+      f"{report['mean_length']:.1f}, {report['seconds']:.1f}s"
+    )
+  print(json.dumps({r["policy"]: r["success_rate"] for r in reports}))
+  errors = [e for r in reports for e in r["errors"]]
+  for err in errors:
     print(f"ERROR: {err}", file=sys.stderr)
-  return 2 if report["errors"] else 0
+  if errors:
+    return 2
+  if args.require_better_than:
+    rates = {r["policy"]: r["success_rate"] for r in reports}
+    if not rates[named[0][0]] > rates[args.require_better_than]:
+      print(
+        f"{named[0][0]} ({rates[named[0][0]]:.3f}) did not beat {args.require_better_than} "
+        f"({rates[args.require_better_than]:.3f})",
+        file=sys.stderr,
+      )
+      return 1
+  return 0
 
 
 if __name__ == "__main__":

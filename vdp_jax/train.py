@@ -118,23 +118,7 @@ def check_bounds_cover(config: ml_collections.ConfigDict, norm_stats: Mapping[st
 
 
 # ----------------------------------------------------------------------------- input
-class ResumableLoader(loader_lib.Loader):
-  """`Loader` whose stream starts at global batch `start_batch`, so a resumed run sees exactly
-  the batches an uninterrupted one would (the sampler is deterministic; skipping replays only
-  the index arithmetic, no images are decoded)."""
-
-  def __init__(self, *args, start_batch: int = 0, **kwargs):
-    super().__init__(*args, **kwargs)
-    self.start_batch = int(start_batch)
-
-  def _global_specs(self):
-    specs = super()._global_specs()
-    for _ in range(self.start_batch):
-      next(specs)
-    yield from specs
-
-
-def make_loader(config: ml_collections.ConfigDict, mesh, start_batch: int = 0) -> ResumableLoader:
+def make_loader(config: ml_collections.ConfigDict, mesh, start_batch: int = 0) -> loader_lib.Loader:
   d = config.data
   sample = transforms.SampleConfig(
     cameras=tuple(c for c in d.cameras if c),
@@ -156,7 +140,7 @@ def make_loader(config: ml_collections.ConfigDict, mesh, start_batch: int = 0) -
     augment=d.augment != "none",
   )
   paths = [p for p in d.paths if p]
-  return ResumableLoader(
+  return loader_lib.Loader(
     paths,
     loader_config,
     weights=list(d.weights) or None,
@@ -314,7 +298,11 @@ class MJXEvaluator:
     ]
     history = {k: jnp.repeat(state.obs[k][:, None], self.eval_config.num_frames, axis=1) for k in keys}
     obs = rollout.policy_observation(self.env, history, self.text[None])
+    if not hasattr(self.policy, "token_weights"):  # baselines and ablations without learned weights
+      return None
     weights = np.asarray(jax.device_get(self.policy.token_weights(params, obs)))[0]  # (N, X, Y, Z)
+    if weights.ndim != 4:  # image-representation ablation: (N, V, h, w), not a volume
+      return None
     top = weights.max(axis=(0, 3))  # (X, Y)
     top = (255 * (top - top.min()) / max(float(np.ptp(top)), 1e-12)).astype(np.uint8)
     frame = np.asarray(jax.device_get(obs["images"]))[0, -1, 0]  # (H, W, 3)
@@ -376,9 +364,9 @@ def train(
     log.warning(warning)
 
   # Model and optimiser.
-  from vdp_jax.models import policy as policy_lib  # pylint: disable=import-outside-toplevel
+  from vdp_jax.models import methods  # pylint: disable=import-outside-toplevel
 
-  policy = policy_lib.VolumeDPPolicy(config.model, norm_stats=norm_stats)
+  policy = methods.make_policy(config.model, norm_stats=norm_stats)  # config.model.method
   tx, schedule = trainer.make_optimizer(config)
 
   # State: born sharded, or restored onto the same shardings.
@@ -444,7 +432,7 @@ def train(
         batch = next(batches)
         if step == start:
           with jax.transfer_guard("allow"):
-            policy.check_obs({k: trainer.local_rows(batch[k]) for k in policy_lib.OBS_KEYS})
+            policy.check_obs({k: trainer.local_rows(batch[k]) for k in policy.obs_keys})
         state, metrics = step_fn(state, batch, train_rng)
         # The previous step's metrics are read while this one runs, so the device never waits.
         with jax.transfer_guard("allow"):

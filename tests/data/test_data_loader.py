@@ -85,6 +85,22 @@ def test_batches_shapes_and_determinism_across_workers(datasets):
   assert all(np.any(np.all(row == allowed, axis=1)) for row in a["language_embedding"])
 
 
+def test_start_batch_resumes_the_stream_exactly(datasets):
+  """A resumed run (start_batch = its step) sees the batches an uninterrupted one sees next,
+  across an epoch boundary of the smaller dataset (augmentation seeds included)."""
+  whole = iter(loader_lib.Loader(datasets, _config(augment=True), process_index=0, process_count=1))
+  expected = [next(whole) for _ in range(7)][5:]
+  resumed = iter(
+    loader_lib.Loader(datasets, _config(augment=True), process_index=0, process_count=1, start_batch=5)
+  )
+  for want in expected:
+    got = next(resumed)
+    for key in want:
+      np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+  with pytest.raises(ValueError, match="start_batch must be >= 0"):
+    loader_lib.Loader(datasets, _config(), process_index=0, process_count=1, start_batch=-1)
+
+
 def test_hosts_load_disjoint_halves_of_the_global_batch(datasets):
   whole = next(iter(loader_lib.Loader(datasets, _config(), process_index=0, process_count=1)))
   halves = [

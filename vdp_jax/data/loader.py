@@ -190,6 +190,9 @@ class Loader:
                     weights=[1, 1], mesh=mesh)
     policy = VolumeDPPolicy(config, norm_stats=loader.norm_stats())
     for batch in loader: ...
+
+  ``start_batch=k`` starts the stream at global batch k (a resumed run passes its step), so it
+  yields exactly what an uninterrupted stream yields from its k-th batch on.
   """
 
   def __init__(
@@ -201,6 +204,7 @@ class Loader:
     data_axis: str = "data",
     process_index: int | None = None,
     process_count: int | None = None,
+    start_batch: int = 0,
   ):
     if isinstance(paths, (str, os.PathLike)):
       paths = [paths]
@@ -213,6 +217,12 @@ class Loader:
         f"weights must be {len(self.paths)} non-negative numbers with a positive sum; got {weights!r}"
       )
     self.weights = weights / weights.sum()
+    if int(start_batch) < 0:
+      raise ValueError(f"start_batch must be >= 0, got {start_batch}")
+    # A resumed run starts its stream at the global batch it stopped at, so it sees exactly the
+    # batches an uninterrupted run would: the sampler is deterministic, and skipping replays only
+    # the index arithmetic (no image is decoded).
+    self.start_batch = int(start_batch)
     self.config = config
     self.mesh = mesh
     self.data_axis = data_axis
@@ -302,7 +312,8 @@ class Loader:
         episode, step = self._steps[d][perms[d][pointers[d]]]
         pointers[d] += 1
         rows[row] = (d, episode, step, batch_number, row)
-      yield rows
+      if batch_number >= self.start_batch:
+        yield rows
       batch_number += 1
 
   def _local_specs(self) -> Iterator[np.ndarray]:

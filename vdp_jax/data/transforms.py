@@ -159,13 +159,19 @@ def merge_norm_stats(stats: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
   return merged
 
 
-def normalize(x: np.ndarray, stats: Mapping[str, Any]) -> np.ndarray:
-  """[min, max] -> [-1, 1] per dimension (constant dimensions map to 0), as the policy does."""
+def normalize(x: np.ndarray, stats: Mapping[str, Any], constant_halfwidth: float = 1.0) -> np.ndarray:
+  """[min, max] -> [-1, 1] per dimension, as the policy does (models/policy.py `_minmax`).
+
+  Constant dimensions get the range [c - constant_halfwidth, c + constant_halfwidth]: 1 for the
+  state, policy.ACTION_CONSTANT_HALFWIDTH (0: the dimension maps to 0) for actions.
+  """
   low = np.asarray(stats["min"], np.float32)
   high = np.asarray(stats["max"], np.float32)
   same = (high - low) < 1e-6
-  low, high = np.where(same, low - 1.0, low), np.where(same, low + 1.0, high)
-  return (2.0 * (np.asarray(x, np.float32) - low) / (high - low) - 1.0).astype(np.float32)
+  low, high = np.where(same, low - constant_halfwidth, low), np.where(same, low + constant_halfwidth, high)
+  span = high - low
+  out = 2.0 * (np.asarray(x, np.float32) - low) / np.where(span > 0, span, 1.0) - 1.0
+  return np.where(span > 0, out, 0.0).astype(np.float32)
 
 
 # --------------------------------------------------------------------------- frame level

@@ -83,6 +83,21 @@ def sinusoidal_positions(num_positions: int, width: int) -> np.ndarray:
   return table.astype(np.float32)
 
 
+def timestep_features(timesteps: jax.Array, dim: int, max_period: float = 10000.0) -> jax.Array:
+  """Sinusoidal features of the diffusion step: timesteps[B] -> [B, dim] float32 =
+  ``[cos(k w_i), sin(k w_i)]`` with ``w_i = exp(-i log(max_period) / (dim / 2 - 1))``, i < dim / 2
+  (DiT-Block Policy's ``_TimeNetwork``; Diffusion Policy's ``SinusoidalPosEmb`` has the same
+  frequencies with sin first)."""
+  if timesteps.ndim != 1:
+    raise ValueError(f"timesteps must have shape (B,), got {tuple(timesteps.shape)}")
+  if dim % 2 or dim < 4:
+    raise ValueError(f"the timestep feature dimension must be even and >= 4, got {dim}")
+  half = dim // 2
+  freqs = jnp.exp(-jnp.arange(half, dtype=jnp.float32) * np.log(max_period) / (half - 1))
+  angles = timesteps.astype(jnp.float32)[:, None] * freqs[None]
+  return jnp.concatenate([jnp.cos(angles), jnp.sin(angles)], axis=-1)
+
+
 class TimestepEmbedding(nn.Module):
   """Diffusion-step embedding: sinusoidal features of k, then Linear-SiLU-Linear (Sec. III-C;
   DiT's timestep embedder as in DiT-Block Policy's ``_TimeNetwork``)."""
@@ -96,14 +111,7 @@ class TimestepEmbedding(nn.Module):
   @nn.compact
   def __call__(self, timesteps: jax.Array) -> jax.Array:
     """timesteps[B] int (or float) -> embedding[B, width]."""
-    if timesteps.ndim != 1:
-      raise ValueError(f"timesteps must have shape (B,), got {tuple(timesteps.shape)}")
-    if self.frequency_dim % 2 or self.frequency_dim < 4:
-      raise ValueError(f"frequency_dim must be even and >= 4, got {self.frequency_dim}")
-    half = self.frequency_dim // 2
-    freqs = jnp.exp(-jnp.arange(half, dtype=jnp.float32) * np.log(self.max_period) / (half - 1))
-    angles = timesteps.astype(jnp.float32)[:, None] * freqs[None]
-    features = jnp.concatenate([jnp.cos(angles), jnp.sin(angles)], axis=-1)
+    features = timestep_features(timesteps, self.frequency_dim, self.max_period)
     dense = lambda name: nn.Dense(  # noqa: E731
       self.width,
       kernel_init=_torch_linear_init,

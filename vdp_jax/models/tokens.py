@@ -14,16 +14,26 @@ voxels within a radius of the end effector and of those points, and ``aux_bce_lo
 class-balanced BCE between the mask and the probability that some token selects a voxel.
 The paper says only "a binary cross-entropy loss encourages high weights in these regions
 and low weights elsewhere"; the exact formulation below is ours (see ``aux_bce_loss``).
+
+Ablations of Table IV reuse these parts (configs/common.py ``ablation``): (b) the same
+learner over the views' 2D feature maps (``conv_rank=2``) with the mask projected into the
+views (``proprio_mask_image``); (c, d, e) ``VoxelTokenSelector`` (random voxels, a coarse
+average-pooled grid, the voxels richest in ground-truth depth points); (h)
+``ConvVolumeToken`` (strided 3D convolutions to one token). Every token source ends in the
+same token MLP (``project_tokens``).
 """
 
 from __future__ import annotations
 
-from typing import Any
+import math
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from vdp_jax import geometry
 
 Dtype = Any
 
@@ -35,8 +45,35 @@ _W_MAX_GAP = 1e-6
 _LOG_NOT_MIN_GAP = 1e-20
 
 
+def project_tokens(pooled: jax.Array, out_dim: int, dtype: Dtype, param_dtype: Dtype) -> jax.Array:
+  """The token MLP ``Dense(out_dim) -> GELU -> Dense(out_dim)`` (submodules 'mlp_in', 'mlp_out').
+
+  Shared by every token source (learned, selected, pooled, convolved) so that the ablations
+  differ only in how the C-dim features are chosen. Call it inside a compact ``__call__``:
+  the Dense layers become submodules of the calling module.
+
+  Args:
+    pooled: (B, M, C) token features.
+    out_dim: output width (the decoder width).
+
+  Returns:
+    (B, M, out_dim) in ``dtype``.
+  """
+  tokens = nn.Dense(out_dim, dtype=dtype, param_dtype=param_dtype, name="mlp_in")(pooled.astype(dtype))
+  return nn.Dense(out_dim, dtype=dtype, param_dtype=param_dtype, name="mlp_out")(nn.gelu(tokens))
+
+
 class SpatialTokenLearner(nn.Module):
   """Goal-aware volume -> N spatial tokens and their voxel weights (Sec. III-B).
+
+  The same module serves the image-representation ablation (Table IV b): with
+  ``conv_rank = 2`` the input is the stack of 2D feature maps (B, V, h, w, C) of all views,
+  the convolutions are 2D (each view convolved on its own, views act as a batch axis), and
+  the softmax runs over all V * h * w pixels, so a token may gather evidence from any view,
+  as a volume token gathers from any voxel. In general the input is (B, *S, C); the last
+  ``conv_rank`` axes of S are convolved and every axis of S is part of the softmax. GroupNorm
+  statistics cover all of S (every view of a sample), the 2D counterpart of normalising over
+  the whole volume.
 
   Memory at paper size (B = 64, 40^3 voxels, C = 32, N = 200, hidden 64): the weights
   (B, N, X*Y*Z) float32 are 3.3 GB (the logits and the returned transposed copy are the
@@ -51,6 +88,8 @@ class SpatialTokenLearner(nn.Module):
       a single convolution maps F^g_3d to the logits.
     kernel: cubic kernel size of the convolutions (SAME padding).
     norm_groups: GroupNorm groups; must divide ``hidden``.
+    conv_rank: spatial rank of the convolutions: 3 for the volume (B, X, Y, Z, C), 2 for
+      the views' feature maps (B, V, h, w, C) of the image-representation ablation.
     dtype: compute dtype of the convolutions and MLP; the softmax and the weighted sum
       over voxels are float32.
     param_dtype: parameter dtype.
@@ -62,6 +101,7 @@ class SpatialTokenLearner(nn.Module):
   num_conv_layers: int = 2
   kernel: int = 3
   norm_groups: int = 8
+  conv_rank: int = 3
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
@@ -70,34 +110,51 @@ class SpatialTokenLearner(nn.Module):
     """Computes spatial tokens.
 
     Args:
-      f3d: (B, X, Y, Z, C) volumetric features.
+      f3d: (B, X, Y, Z, C) volumetric features (conv_rank 3), or more generally (B, *S, C)
+        with the last conv_rank axes of S convolved, e.g. (B, V, h, w, C) image features
+        of V views for conv_rank 2.
       text: (B, C_text) text embedding; projected to C by a Dense layer if C_text != C.
 
     Returns:
       tokens: (B, N, out_dim) spatial tokens after the MLP (``dtype``). The pooled tokens
         before the MLP, (B, N, C) float32, are sown as intermediates/'pooled_tokens'.
-      weights: (B, N, X, Y, Z) float32, each token's softmax over the voxels (sums to 1).
+      weights: (B, N, X, Y, Z) float32 (generally (B, N, *S)), each token's softmax over the
+        voxels (pixels of all views) (sums to 1).
     """
     f3d = jnp.asarray(f3d)
     text = jnp.asarray(text)
-    if f3d.ndim != 5:
+    if self.conv_rank < 1:
+      raise ValueError(f"conv_rank must be >= 1, got {self.conv_rank}")
+    if self.conv_rank == 3 and f3d.ndim != 5:
       raise ValueError(f"f3d: expected (B, X, Y, Z, C), got {tuple(f3d.shape)}")
-    b, gx, gy, gz, channels = f3d.shape
+    if f3d.ndim < 2 + self.conv_rank:
+      raise ValueError(
+        f"f3d: expected (B, *S, C) with at least conv_rank = {self.conv_rank} spatial axes "
+        f"(e.g. (B, V, h, w, C) for 2), got {tuple(f3d.shape)}"
+      )
+    b, spatial, channels = f3d.shape[0], tuple(f3d.shape[1:-1]), f3d.shape[-1]
     if text.ndim != 2 or text.shape[0] != b:
       raise ValueError(f"text: expected (B, C_text) with B = {b}, got {tuple(text.shape)}")
     if self.num_conv_layers < 1:
       raise ValueError(f"num_conv_layers must be >= 1, got {self.num_conv_layers}")
     if self.num_conv_layers > 1 and self.hidden % self.norm_groups:
       raise ValueError(f"hidden ({self.hidden}) must be divisible by norm_groups ({self.norm_groups})")
-    num_voxels = gx * gy * gz
+    num_voxels = math.prod(spatial)
 
     if text.shape[-1] != channels:
       text = nn.Dense(channels, dtype=self.dtype, param_dtype=self.param_dtype, name="text_proj")(text)
-    text_volume = jnp.broadcast_to(text.astype(self.dtype)[:, None, None, None, :], (b, gx, gy, gz, channels))
+    text_b = text.astype(self.dtype).reshape((b,) + (1,) * len(spatial) + (channels,))
+    text_volume = jnp.broadcast_to(text_b, f3d.shape)
     x = jnp.concatenate([f3d.astype(self.dtype), text_volume], axis=-1)  # F^g_3d (2C)
 
+    # flax's Conv treats every axis before the last conv_rank spatial ones as a batch axis.
     conv = lambda feats, name: nn.Conv(
-      feats, (self.kernel,) * 3, padding="SAME", dtype=self.dtype, param_dtype=self.param_dtype, name=name
+      feats,
+      (self.kernel,) * self.conv_rank,
+      padding="SAME",
+      dtype=self.dtype,
+      param_dtype=self.param_dtype,
+      name=name,
     )
     for layer in range(self.num_conv_layers - 1):
       x = conv(self.hidden, f"conv_{layer}")(x)
@@ -105,7 +162,7 @@ class SpatialTokenLearner(nn.Module):
         num_groups=self.norm_groups, dtype=self.dtype, param_dtype=self.param_dtype, name=f"norm_{layer}"
       )(x)
       x = nn.gelu(x)
-    logits = conv(self.num_tokens, f"conv_{self.num_conv_layers - 1}")(x)  # (B,X,Y,Z,N)
+    logits = conv(self.num_tokens, f"conv_{self.num_conv_layers - 1}")(x)  # (B, *S, N)
 
     # Softmax over voxels in float32: at 64,000 voxels a weight is ~1.6e-5 on average,
     # below bf16's resolution near the typical max.
@@ -118,15 +175,240 @@ class SpatialTokenLearner(nn.Module):
       precision=jax.lax.Precision.HIGHEST,
     )
     self.sow("intermediates", "pooled_tokens", pooled)
-
-    tokens = nn.Dense(self.out_dim, dtype=self.dtype, param_dtype=self.param_dtype, name="mlp_in")(
-      pooled.astype(self.dtype)
-    )
-    tokens = nn.Dense(self.out_dim, dtype=self.dtype, param_dtype=self.param_dtype, name="mlp_out")(
-      nn.gelu(tokens)
-    )
-    weights = jnp.transpose(weights, (0, 2, 1)).reshape(b, self.num_tokens, gx, gy, gz)
+    tokens = project_tokens(pooled, self.out_dim, self.dtype, self.param_dtype)
+    weights = jnp.transpose(weights, (0, 2, 1)).reshape((b, self.num_tokens) + spatial)
     return tokens, weights
+
+
+# ------------------------------------------------------- token-selection ablations
+
+
+def random_voxel_indices(num_voxels: int, num_tokens: int, seed: int) -> np.ndarray:
+  """N distinct voxel indices drawn uniformly without replacement (Table IV c), sorted.
+
+  The paper says only "randomly samples N tokens from the volume"; a set fixed per model (not
+  redrawn every step) gives each token slot one meaning for the decoder, as a learned token has,
+  so the ablation isolates *where* the tokens come from. Drawn once on the host from numpy's
+  PCG64 ``default_rng(seed)``, the set is a constant of the configuration (seed in
+  ``config.ablation.random_seed``) that training, evaluation and a restored checkpoint share,
+  not a parameter; sorting puts the tokens in the grid's raster order.
+
+  Args:
+    num_voxels: X * Y * Z.
+    num_tokens: N <= num_voxels.
+    seed: integer seed.
+
+  Returns:
+    (N,) int32 flat indices into the (X, Y, Z) grid (C order).
+  """
+  if not 1 <= num_tokens <= num_voxels:
+    raise ValueError(f"num_tokens: expected 1 <= N <= {num_voxels} voxels, got {num_tokens}")
+  chosen = np.random.default_rng(seed).choice(num_voxels, size=num_tokens, replace=False)
+  return np.sort(chosen).astype(np.int32)
+
+
+def check_coarse_grid(grid_shape: Sequence[int], coarse_grid: Sequence[int]) -> tuple[int, int, int]:
+  """(X/cx, Y/cy, Z/cz) block size; ValueError unless every coarse axis divides its grid axis."""
+  grid, coarse = tuple(int(n) for n in grid_shape), tuple(int(n) for n in coarse_grid)
+  if len(coarse) != 3 or any(n < 1 for n in coarse) or any(g % n for g, n in zip(grid, coarse)):
+    raise ValueError(
+      f"coarse_grid: expected three positive integers dividing grid_shape {grid} (e.g. 10 for 40), "
+      f"got {tuple(coarse_grid)}"
+    )
+  return tuple(g // n for g, n in zip(grid, coarse))
+
+
+def coarse_pool(f3d: jax.Array, coarse_grid: Sequence[int]) -> jax.Array:
+  """Average-pools the volume onto a coarser grid (Table IV d, "All" at 10^3).
+
+  out[b, i, j, k] = mean of f3d[b, i*sx:(i+1)*sx, j*sy:(j+1)*sy, k*sz:(k+1)*sz] with
+  (sx, sy, sz) = grid / coarse_grid, so coarse voxel (i, j, k) is exactly the union of the
+  fine voxels it covers (Eq. 1 with s' = s * (sx, sy, sz)).
+
+  Args:
+    f3d: (B, X, Y, Z, C).
+    coarse_grid: (cx, cy, cz), each dividing its axis.
+
+  Returns:
+    (B, cx, cy, cz, C) float32.
+  """
+  if f3d.ndim != 5:
+    raise ValueError(f"f3d: expected (B, X, Y, Z, C), got {tuple(f3d.shape)}")
+  b, gx, gy, gz, c = f3d.shape
+  sx, sy, sz = check_coarse_grid((gx, gy, gz), coarse_grid)
+  cx, cy, cz = gx // sx, gy // sy, gz // sz
+  blocks = f3d.astype(jnp.float32).reshape(b, cx, sx, cy, sy, cz, sz, c)
+  return jnp.mean(blocks, axis=(2, 4, 6))
+
+
+def top_count_indices(counts: jax.Array, num_tokens: int) -> jax.Array:
+  """Flat indices of the N voxels with the most points (Table IV e), most points first.
+
+  ``lax.top_k`` breaks ties by the lower index, so with fewer than N occupied voxels the
+  rest of the selection is the first empty voxels in raster order (a deterministic filler).
+
+  Args:
+    counts: (B, X, Y, Z) points per voxel (``volume.voxel_point_counts``).
+    num_tokens: N <= X * Y * Z.
+
+  Returns:
+    (B, N) int32 flat indices (C order).
+  """
+  if counts.ndim != 4:
+    raise ValueError(f"counts: expected (B, X, Y, Z), got {tuple(counts.shape)}")
+  flat = counts.reshape(counts.shape[0], -1)
+  if not 1 <= num_tokens <= flat.shape[1]:
+    raise ValueError(f"num_tokens: expected 1 <= N <= {flat.shape[1]} voxels, got {num_tokens}")
+  _, indices = jax.lax.top_k(jax.lax.stop_gradient(flat.astype(jnp.float32)), num_tokens)
+  return indices.astype(jnp.int32)
+
+
+def gather_voxels(f3d: jax.Array, indices: jax.Array) -> jax.Array:
+  """Voxel features at flat indices: (B, X, Y, Z, C), (B, M) or (M,) int -> (B, M, C)."""
+  b, c = f3d.shape[0], f3d.shape[-1]
+  flat = f3d.reshape(b, -1, c)
+  indices = jnp.broadcast_to(jnp.asarray(indices, jnp.int32), (b,) + jnp.shape(indices)[-1:])
+  return jnp.take_along_axis(flat, indices[..., None], axis=1)
+
+
+class VoxelTokenSelector(nn.Module):
+  """Spatial tokens from a fixed rule instead of learned weights (Table IV c, d, e).
+
+    "random": the features of N voxels drawn once from ``seed`` (``random_voxel_indices``);
+    "coarse": every voxel of the volume average-pooled to ``coarse_grid`` (``coarse_pool``),
+              prod(coarse_grid) tokens (1000 at 10^3);
+    "depth":  the features of the N voxels holding the most ground-truth depth points
+              (``top_count_indices`` on counts from ``volume.voxel_point_counts``).
+
+  The chosen C-dim features go through the same token MLP as the learned tokens
+  (``project_tokens``). There are no token weights, so no auxiliary BCE applies (the rule is
+  not trained). Each voxel feature already carries its place in the grid (the volume's learned
+  per-voxel queries and positional encoding, ``VolumeEncoder``), so no extra position is added.
+
+  Attributes:
+    mode: "random" | "coarse" | "depth".
+    num_tokens: N for "random" and "depth".
+    out_dim: token width (decoder width).
+    coarse_grid: (cx, cy, cz) for "coarse".
+    seed: seed of the random voxel set for "random".
+  """
+
+  mode: str
+  num_tokens: int
+  out_dim: int
+  coarse_grid: tuple[int, int, int] = (10, 10, 10)
+  seed: int = 0
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, f3d: jax.Array, counts: jax.Array | None = None) -> jax.Array:
+    """Selects and projects voxel tokens.
+
+    Args:
+      f3d: (B, X, Y, Z, C) volumetric features.
+      counts: (B, X, Y, Z) points per voxel; required for mode "depth", unused otherwise.
+
+    Returns:
+      (B, M, out_dim) tokens, M = N ("random", "depth") or prod(coarse_grid) ("coarse").
+      The features before the MLP, (B, M, C) float32, are sown as
+      intermediates/'pooled_tokens' and, for "random" / "depth", the flat voxel indices
+      (B, M) as intermediates/'voxel_indices'.
+    """
+    f3d = jnp.asarray(f3d)
+    if f3d.ndim != 5:
+      raise ValueError(f"f3d: expected (B, X, Y, Z, C), got {tuple(f3d.shape)}")
+    b, gx, gy, gz, c = f3d.shape
+    if self.mode == "coarse":
+      pooled = coarse_pool(f3d, self.coarse_grid).reshape(b, -1, c)
+    elif self.mode in ("random", "depth"):
+      if self.mode == "random":
+        indices = jnp.broadcast_to(
+          jnp.asarray(random_voxel_indices(gx * gy * gz, self.num_tokens, self.seed)), (b, self.num_tokens)
+        )
+      else:
+        if counts is None or tuple(counts.shape) != (b, gx, gy, gz):
+          raise ValueError(
+            f"counts: mode 'depth' needs (B, X, Y, Z) = {(b, gx, gy, gz)} point counts, got "
+            f"{None if counts is None else tuple(counts.shape)}"
+          )
+        indices = top_count_indices(counts, self.num_tokens)
+      self.sow("intermediates", "voxel_indices", indices)
+      pooled = gather_voxels(f3d.astype(jnp.float32), indices)
+    else:
+      raise ValueError(f"mode: expected 'random', 'coarse' or 'depth', got {self.mode!r}")
+    self.sow("intermediates", "pooled_tokens", pooled)
+    return project_tokens(pooled, self.out_dim, self.dtype, self.param_dtype)
+
+
+def conv_token_layers(grid_shape: Sequence[int]) -> int:
+  """Strided convolutions of ``ConvVolumeToken``: ceil(log2(max axis)) - 2, at least 1.
+
+  Each stride-2 SAME convolution halves the grid (rounding up), so the largest axis ends with 3
+  or 4 cells before the global pool: 40 -> 20 -> 10 -> 5 -> 3 (4 layers) at paper size, 6 -> 3
+  (1 layer) for the tiny grid.
+  """
+  return max(1, math.ceil(math.log2(max(int(n) for n in grid_shape))) - 2)
+
+
+class ConvVolumeToken(nn.Module):
+  """3D convolutions compress the volume into one token (Table IV h, "Conv").
+
+  ``num_layers`` (default ``conv_token_layers``) stride-2 3x3x3 convolutions, each followed by
+  GroupNorm and GELU, with channels doubling from 2C and capped at ``out_dim``; then a global
+  average pool over the remaining cells and the token MLP (``project_tokens``). The paper says
+  only "a sequence of convolution layers"; strided convolutions with a final global pool are
+  the standard 3D-CNN encoder, and doubling the width while each layer divides the cell count
+  by 8 keeps the later layers cheap and ends at the decoder width.
+  The input is F3d alone, as the paper words it ("process the volumetric features"); text and
+  proprioception join the single conditioning token in the policy (``VolumeDPModel``).
+
+  Attributes:
+    out_dim: token width (decoder width).
+    num_layers: strided convolutions; None: ``conv_token_layers`` of the grid.
+    kernel: cubic kernel size.
+    norm_groups: GroupNorm groups (reduced to a divisor of the channels where needed).
+  """
+
+  out_dim: int
+  num_layers: int | None = None
+  kernel: int = 3
+  norm_groups: int = 8
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, f3d: jax.Array) -> jax.Array:
+    """(B, X, Y, Z, C) volumetric features -> (B, 1, out_dim) one token (``dtype``)."""
+    f3d = jnp.asarray(f3d)
+    if f3d.ndim != 5:
+      raise ValueError(f"f3d: expected (B, X, Y, Z, C), got {tuple(f3d.shape)}")
+    channels = f3d.shape[-1]
+    num_layers = self.num_layers if self.num_layers is not None else conv_token_layers(f3d.shape[1:4])
+    if num_layers < 1:
+      raise ValueError(f"num_layers must be >= 1, got {num_layers}")
+    x = f3d.astype(self.dtype)
+    for layer in range(num_layers):
+      width = min(channels * 2 ** (layer + 1), max(self.out_dim, channels))
+      x = nn.Conv(
+        width,
+        (self.kernel,) * 3,
+        strides=2,
+        padding="SAME",
+        dtype=self.dtype,
+        param_dtype=self.param_dtype,
+        name=f"conv_{layer}",
+      )(x)
+      x = nn.GroupNorm(
+        num_groups=math.gcd(self.norm_groups, width),
+        dtype=self.dtype,
+        param_dtype=self.param_dtype,
+        name=f"norm_{layer}",
+      )(x)
+      x = nn.gelu(x)
+    pooled = jnp.mean(x.astype(jnp.float32), axis=(1, 2, 3))[:, None]  # (B, 1, width)
+    self.sow("intermediates", "pooled_tokens", pooled)
+    return project_tokens(pooled, self.out_dim, self.dtype, self.param_dtype)
 
 
 # --------------------------------------------------------------------- auxiliary mask
@@ -210,6 +492,31 @@ def pad_points(points: np.ndarray, num_points: int) -> tuple[np.ndarray, np.ndar
   return padded, valid
 
 
+def _mask_points(eef_pos, event_points, event_valid) -> tuple[jax.Array, jax.Array]:
+  """[eef, events] points (B, 1 + K, 3) float32 and their validity (B, 1 + K) bool, checked."""
+  eef_pos = jnp.asarray(eef_pos, jnp.float32)
+  if eef_pos.ndim != 2 or eef_pos.shape[-1] != 3:
+    raise ValueError(f"eef_pos: expected (B, 3), got {tuple(eef_pos.shape)}")
+  b = eef_pos.shape[0]
+  points = eef_pos[:, None, :]  # (B, 1, 3)
+  valid = jnp.ones((b, 1), bool)
+  if event_points is not None:
+    event_points = jnp.asarray(event_points, jnp.float32)
+    if event_points.ndim != 3 or event_points.shape[0] != b or event_points.shape[-1] != 3:
+      raise ValueError(f"event_points: expected (B, K, 3) with B = {b}, got {tuple(event_points.shape)}")
+    k = event_points.shape[1]
+    if event_valid is None:
+      event_valid = jnp.ones((b, k), bool)
+    event_valid = jnp.asarray(event_valid)
+    if tuple(event_valid.shape) != (b, k):
+      raise ValueError(f"event_valid: expected (B, K) = {(b, k)}, got {tuple(event_valid.shape)}")
+    points = jnp.concatenate([points, event_points], axis=1)
+    valid = jnp.concatenate([valid, event_valid.astype(bool)], axis=1)
+  elif event_valid is not None:
+    raise ValueError("event_valid was given without event_points")
+  return points, valid
+
+
 def proprio_mask(
   voxel_centers: jax.Array,
   eef_pos: jax.Array,
@@ -234,33 +541,79 @@ def proprio_mask(
     (B, X, Y, Z) float32 mask in {0, 1}.
   """
   centers = jnp.asarray(voxel_centers, jnp.float32)
-  eef_pos = jnp.asarray(eef_pos, jnp.float32)
   if centers.ndim != 4 or centers.shape[-1] != 3:
     raise ValueError(f"voxel_centers: expected (X, Y, Z, 3), got {tuple(centers.shape)}")
-  if eef_pos.ndim != 2 or eef_pos.shape[-1] != 3:
-    raise ValueError(f"eef_pos: expected (B, 3), got {tuple(eef_pos.shape)}")
-  b = eef_pos.shape[0]
-  points = eef_pos[:, None, :]  # (B, 1, 3)
-  valid = jnp.ones((b, 1), bool)
-  if event_points is not None:
-    event_points = jnp.asarray(event_points, jnp.float32)
-    if event_points.ndim != 3 or event_points.shape[0] != b or event_points.shape[-1] != 3:
-      raise ValueError(f"event_points: expected (B, K, 3) with B = {b}, got {tuple(event_points.shape)}")
-    k = event_points.shape[1]
-    if event_valid is None:
-      event_valid = jnp.ones((b, k), bool)
-    event_valid = jnp.asarray(event_valid)
-    if tuple(event_valid.shape) != (b, k):
-      raise ValueError(f"event_valid: expected (B, K) = {(b, k)}, got {tuple(event_valid.shape)}")
-    points = jnp.concatenate([points, event_points], axis=1)
-    valid = jnp.concatenate([valid, event_valid.astype(bool)], axis=1)
-  elif event_valid is not None:
-    raise ValueError("event_valid was given without event_points")
+  points, valid = _mask_points(eef_pos, event_points, event_valid)
 
   diff = centers[None, :, :, :, None, :] - points[:, None, None, None, :, :]
   dist2 = jnp.sum(diff * diff, axis=-1)  # (B, X, Y, Z, 1 + K); fused into the min
   dist2 = jnp.where(valid[:, None, None, None, :], dist2, jnp.inf)
   return (jnp.min(dist2, axis=-1) <= radius * radius).astype(jnp.float32)
+
+
+def proprio_mask_image(
+  eef_pos: jax.Array,
+  event_points: jax.Array | None,
+  event_valid: jax.Array | None,
+  intrinsics: jax.Array,
+  extrinsics: jax.Array,
+  feature_hw: Sequence[int],
+  radius: float,
+  near: float = 1e-3,
+) -> jax.Array:
+  """The proprioceptive mask seen by each view: the image-representation ablation's target.
+
+  For Table IV (b) the token weights live on the views' feature maps, so the mask of
+  ``proprio_mask`` is carried over by projecting its points (Eq. 2): a feature pixel of view v
+  is positive if it contains the projection of a valid point in front of the camera, or if its
+  centre lies inside the ellipse of semi-axes (fx r / z, fy r / z) around that projection, the
+  image of the ball of radius r at depth z (exact for a ball on the optical axis). Keeping the
+  supervision (rather than switching it off) keeps (b) different from (a) only in the
+  representation, as the paper states ("keeping the rest of the pipeline unchanged").
+  Occlusion is ignored, as the 3D mask ignores it.
+
+  Args:
+    eef_pos: (B, 3) current end-effector positions.
+    event_points: (B, K, 3) gripper-change positions, or None.
+    event_valid: (B, K) bool, or None (see ``proprio_mask``).
+    intrinsics: (B, V, 3, 3) K of the feature maps (``geometry.resize_intrinsics`` of the
+      image K to feature_hw).
+    extrinsics: (B, V, 4, 4) world -> camera.
+    feature_hw: static (h, w) of the feature maps.
+    radius: metres.
+    near: points need camera z > near.
+
+  Returns:
+    (B, V, h, w) float32 mask in {0, 1}.
+  """
+  points, valid = _mask_points(eef_pos, event_points, event_valid)
+  b = points.shape[0]
+  intrinsics = jnp.asarray(intrinsics, jnp.float32)
+  extrinsics = jnp.asarray(extrinsics, jnp.float32)
+  if intrinsics.ndim != 4 or intrinsics.shape[0] != b or intrinsics.shape[-2:] != (3, 3):
+    raise ValueError(f"intrinsics: expected (B, V, 3, 3) with B = {b}, got {tuple(intrinsics.shape)}")
+  if tuple(extrinsics.shape) != tuple(intrinsics.shape[:2]) + (4, 4):
+    raise ValueError(
+      f"extrinsics: expected (B, V, 4, 4) = {tuple(intrinsics.shape[:2]) + (4, 4)}, got {tuple(extrinsics.shape)}"
+    )
+  fh, fw = (int(n) for n in feature_hw)
+  uv, depth, _ = geometry.project(
+    points[:, None], intrinsics[:, :, None], extrinsics[:, :, None], (fh, fw)
+  )  # (B, V, P, 2), (B, V, P)
+  usable = valid[:, None, :] & (depth > near)  # (B, V, P)
+  z = jnp.maximum(depth, near)
+  semi_u = intrinsics[..., 0, 0][..., None] * radius / z  # (B, V, P) pixels
+  semi_v = intrinsics[..., 1, 1][..., None] * radius / z
+  cols = jnp.arange(fw, dtype=jnp.float32)
+  rows = jnp.arange(fh, dtype=jnp.float32)
+  u = uv[..., 0][..., None, None]  # (B, V, P, 1, 1)
+  v = uv[..., 1][..., None, None]
+  du = (cols + 0.5)[None, :] - u  # (B, V, P, 1, w)
+  dv = (rows + 0.5)[:, None] - v  # (B, V, P, h, 1)
+  in_ellipse = (du / semi_u[..., None, None]) ** 2 + (dv / semi_v[..., None, None]) ** 2 <= 1.0
+  contains = (jnp.floor(u) == cols[None, :]) & (jnp.floor(v) == rows[:, None])
+  hit = (in_ellipse | contains) & usable[..., None, None]  # (B, V, P, h, w)
+  return jnp.any(hit, axis=2).astype(jnp.float32)
 
 
 def aux_bce_loss(weights: jax.Array, mask: jax.Array) -> jax.Array:
@@ -284,8 +637,10 @@ def aux_bce_loss(weights: jax.Array, mask: jax.Array) -> jax.Array:
   the mean over the batch.
 
   Args:
-    weights: (B, N, X, Y, Z) token weights (softmax over voxels per token).
-    mask: (B, X, Y, Z) target in [0, 1] (``proprio_mask``).
+    weights: (B, N, X, Y, Z) token weights (softmax over voxels per token); for the image
+      representation (B, N, V, h, w), a softmax over the pixels of all views.
+    mask: (B, X, Y, Z) target in [0, 1] (``proprio_mask``); (B, V, h, w) for images
+      (``proprio_mask_image``).
 
   Returns:
     Scalar float32 loss.

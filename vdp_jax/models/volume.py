@@ -62,6 +62,9 @@ full; ``attention_batch_chunk`` trades ~4 % time for ~10 GiB at batch 64, and
 ``remat=True`` pays off only for num_layers > 1 (with one layer it measured +2.5 GiB,
 +20 % time). The sampling itself always runs on float32 value maps (see
 ``_deformable_attention_core``).
+
+The GT-depth ablation of Table IV (e) uses the same grid: ``unproject_depth`` lifts depth
+maps to world points and ``voxel_point_counts`` counts them per voxel.
 """
 
 from __future__ import annotations
@@ -272,6 +275,95 @@ def project_reference_points(
   )
   scale = jnp.asarray([fw / width, fh / height], jnp.float32)
   return uv * scale, valid
+
+
+def unproject_depth(
+  depth: jax.Array, intrinsics: jax.Array, extrinsics: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+  """World points of every pixel of a depth map (inverse of Eq. 2; GT-depth ablation, Table IV e).
+
+  Pixel (i, j) has centre (u, v) = (j + 0.5, i + 0.5) and camera-frame depth z (metres, the
+  camera z as the renderer writes it, not the ray length). With K = [[fx, s, cx], [0, fy, cy],
+  [0, 0, 1]] the camera point is y_c = (v - cy) z / fy, x_c = (u z - s y_c - cx z) / fx, z_c = z,
+  and the world point p = R^T (p_c - t) for extrinsics [R | t] (world -> camera). Written as
+  elementwise products (no matmul) so GPUs do not run it in TF32, as ``geometry.project``.
+
+  Args:
+    depth: (..., H, W) float depth maps; 0, negative or non-finite values mean "no hit".
+    intrinsics: (..., 3, 3) K of the (H, W) image.
+    extrinsics: (..., 4, 4) world -> camera (OpenCV axes).
+
+  Returns:
+    points: (..., H, W, 3) float32 world points (0 where invalid).
+    valid: (..., H, W) bool, depth finite and > 0.
+  """
+  depth = jnp.asarray(depth)
+  intrinsics = jnp.asarray(intrinsics, jnp.float32)
+  extrinsics = jnp.asarray(extrinsics, jnp.float32)
+  if depth.ndim < 2:
+    raise ValueError(f"depth: expected (..., H, W), got {tuple(depth.shape)}")
+  lead = depth.shape[:-2]
+  if tuple(intrinsics.shape) != lead + (3, 3):
+    raise ValueError(
+      f"intrinsics: expected {lead + (3, 3)} for depth {tuple(depth.shape)}, got {tuple(intrinsics.shape)}"
+    )
+  if tuple(extrinsics.shape) != lead + (4, 4):
+    raise ValueError(
+      f"extrinsics: expected {lead + (4, 4)} for depth {tuple(depth.shape)}, got {tuple(extrinsics.shape)}"
+    )
+  height, width = depth.shape[-2:]
+  depth = depth.astype(jnp.float32)
+  valid = jnp.isfinite(depth) & (depth > 0)
+  z = jnp.where(valid, depth, 0.0)
+  u = jnp.arange(width, dtype=jnp.float32)[None, :] + 0.5  # (1, W)
+  v = jnp.arange(height, dtype=jnp.float32)[:, None] + 0.5  # (H, 1)
+  k = lambda r, c: intrinsics[..., r, c][..., None, None]
+  y_c = (v - k(1, 2)) * z / k(1, 1)
+  x_c = (u * z - k(0, 1) * y_c - k(0, 2) * z) / k(0, 0)
+  cam = jnp.stack([x_c, y_c, z], axis=-1)  # (..., H, W, 3)
+  rotation = extrinsics[..., None, None, :3, :3]
+  translation = extrinsics[..., None, None, :3, 3]
+  # p_j = sum_i R[i, j] (c_i - t_i): R^T without a matmul.
+  points = jnp.sum(rotation * (cam - translation)[..., :, None], axis=-2)
+  return jnp.where(valid[..., None], points, 0.0), valid
+
+
+def voxel_point_counts(
+  points: jax.Array,
+  valid: jax.Array,
+  bounds: Sequence[Sequence[float]],
+  grid_shape: Sequence[int],
+) -> jax.Array:
+  """Number of valid points inside each voxel (the occupancy heuristic of Table IV e).
+
+  A point belongs to voxel floor((p - min) / s) (``geometry.world_to_voxel_index``); points
+  outside the bounds or not valid are not counted.
+
+  Args:
+    points: (B, P, 3) world points.
+    valid: (B, P) bool.
+    bounds: static ((xmin, ymin, zmin), (xmax, ymax, zmax)).
+    grid_shape: static (X, Y, Z).
+
+  Returns:
+    (B, X, Y, Z) float32 counts (exact integers up to 2^24 points per voxel).
+  """
+  points = jnp.asarray(points)
+  if points.ndim != 3 or points.shape[-1] != 3:
+    raise ValueError(f"points: expected (B, P, 3), got {tuple(points.shape)}")
+  if tuple(valid.shape) != tuple(points.shape[:2]):
+    raise ValueError(f"valid: expected (B, P) = {tuple(points.shape[:2])}, got {tuple(valid.shape)}")
+  grid = tuple(int(n) for n in grid_shape)
+  index = jnp.floor(geometry.world_to_voxel_index(points, np.asarray(bounds, np.float64), grid))
+  limits = jnp.asarray(grid, index.dtype)
+  inside = valid & jnp.all((index >= 0) & (index < limits), axis=-1)
+  index = jnp.where(inside[..., None], index, 0).astype(jnp.int32)
+  flat = (index[..., 0] * grid[1] + index[..., 1]) * grid[2] + index[..., 2]  # (B, P)
+  num_voxels = grid[0] * grid[1] * grid[2]
+  counts = jax.vmap(lambda f, w: jnp.bincount(f, weights=w, length=num_voxels))(
+    flat, inside.astype(jnp.float32)
+  )
+  return counts.reshape((points.shape[0],) + grid)
 
 
 class DeformableCrossAttention(nn.Module):

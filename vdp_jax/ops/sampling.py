@@ -21,6 +21,13 @@ its cotangent again in the backward pass), while the masks are a few elementwise
 (..., 4) arrays that XLA fuses into the gather's consumer. Gradients come from autodiff:
 the backward of the gather wrt features is a scatter-add, the one wrt uv flows through the
 bilinear weights.
+
+Alternative (issue 7, not the default; bench/sampling.py times it beside this one):
+``bilinear_sample_batched_stacked`` gathers one contiguous 4C row per sample, addressed by
+one index instead of a (..., 4) index array, from a corner-stacked (B, H + 1, W + 1, 4C)
+copy of the map (it pays the padding the default avoids, 4x the map per call: tens of MB at
+paper size against GBs of samples), with a custom VJP whose feature gradient is one float32
+scatter-add of those rows.
 """
 
 from __future__ import annotations
@@ -146,3 +153,192 @@ def bilinear_sample_batched(features: jax.Array, uv: jax.Array) -> jax.Array:
   table = features.reshape(batch * height * width, channels)
   corners = table.at[flat + offsets].get(mode="promise_in_bounds")
   return _combine(corners, weights, features.dtype)
+
+
+# --------------------------------------------------------------------------- corner-stacked variant
+#
+# Not the default (volume.py uses ``bilinear_sample_batched``): an alternative formulation for
+# issue 7 that bench/sampling.py times beside it; which one volume.py uses is decided on GPU
+# numbers.
+
+
+def corner_stacked_table(features: jax.Array) -> jax.Array:
+  """Packs the four bilinear corners of every cell into one contiguous row.
+
+  The map is zero-padded by one pixel on every side, P[i + 1, j + 1] = F[i, j], and cell
+  (i, j), i in [0, H], j in [0, W], holds [P[i, j], P[i, j + 1], P[i + 1, j], P[i + 1, j + 1]]:
+  the corners (y0, x0), (y0, x1), (y1, x0), (y1, x1) of every sample whose top-left corner
+  is feature pixel (i - 1, j - 1). The padding is what lets samples in the outer half pixel
+  (top-left corner at row or column -1) find their cell.
+
+  Args:
+    features: (B, H, W, C) feature maps.
+
+  Returns:
+    (B, H + 1, W + 1, 4 * C) table, corner-major in the last axis, features' dtype.
+  """
+  padded = jnp.pad(features, ((0, 0), (1, 1), (1, 1), (0, 0)))
+  return jnp.concatenate(
+    [padded[:, :-1, :-1], padded[:, :-1, 1:], padded[:, 1:, :-1], padded[:, 1:, 1:]], axis=-1
+  )
+
+
+def _unstack_corner_gradient(grad_table: jax.Array, channels: int) -> jax.Array:
+  """Transpose of ``corner_stacked_table``: (B, H + 1, W + 1, 4C) -> (B, H, W, C).
+
+  Feature pixel (a, b) is slot 0 of cell (a + 1, b + 1), slot 1 of (a + 1, b), slot 2 of
+  (a, b + 1) and slot 3 of (a, b); the padding's gradient is dropped.
+  """
+  g = grad_table.reshape(grad_table.shape[:-1] + (4, channels))
+  return g[:, 1:, 1:, 0] + g[:, 1:, :-1, 1] + g[:, :-1, 1:, 2] + g[:, :-1, :-1, 3]
+
+
+def _cells_and_weights(uv: jax.Array, height: int, width: int):
+  """Cell index (B, ...) into the stacked (H + 1) x (W + 1) grid, weights, their uv slopes.
+
+  uv is already float (at least float32). Returns
+    cell: int32 (B, ...), row-major index of the sample's cell, in [0, (H + 1) (W + 1)).
+    weights: (B, ..., 4) bilinear weights, 0 for corners outside the map (same values as
+      ``_corner_indices_and_weights``).
+    slopes: ((B, ..., 4), (B, ..., 4)) d weights / du and d weights / dv (zero where masked),
+      for the custom backward pass.
+  """
+  x = uv[..., 0] - 0.5
+  y = uv[..., 1] - 0.5
+  x0 = jnp.floor(x)
+  y0 = jnp.floor(y)
+  dx = x - x0
+  dy = y - y0
+  # Masks on the float floors, before any integer cast, so huge uv stay well defined.
+  x0_in = (x0 >= 0) & (x0 < width)
+  x1_in = (x0 >= -1) & (x0 < width - 1)
+  y0_in = (y0 >= 0) & (y0 < height)
+  y1_in = (y0 >= -1) & (y0 < height - 1)
+  inside = jnp.stack([y0_in & x0_in, y0_in & x1_in, y1_in & x0_in, y1_in & x1_in], axis=-1)
+  one = jnp.ones((), uv.dtype)
+  wx = jnp.stack([one - dx, dx, one - dx, dx], axis=-1)
+  wy = jnp.stack([one - dy, one - dy, dy, dy], axis=-1)
+  zero = jnp.zeros((), uv.dtype)
+  weights = jnp.where(inside, wx * wy, zero)
+  sign_x = jnp.asarray([-1, 1, -1, 1], uv.dtype)
+  sign_y = jnp.asarray([-1, -1, 1, 1], uv.dtype)
+  slopes = (jnp.where(inside, wy * sign_x, zero), jnp.where(inside, wx * sign_y, zero))
+  # A sample with any corner inside has its top-left corner in [-1, H - 1] x [-1, W - 1];
+  # clamping the others there keeps their (fully masked) cell in range.
+  cell_x = (jnp.clip(x0, -1, width - 1) + 1).astype(jnp.int32)
+  cell_y = (jnp.clip(y0, -1, height - 1) + 1).astype(jnp.int32)
+  return cell_y * (width + 1) + cell_x, weights, slopes
+
+
+def _stacked_rows(table: jax.Array, cell: jax.Array) -> jax.Array:
+  """Gathers one 4C row per sample: table (B, H + 1, W + 1, 4C), cell (B, ...) -> (B, ..., 4, C)."""
+  batch, cells_y, cells_x, width4 = table.shape
+  offsets = (jnp.arange(batch, dtype=jnp.int32) * (cells_y * cells_x)).reshape(
+    (batch,) + (1,) * (cell.ndim - 1)
+  )
+  rows = table.reshape(batch * cells_y * cells_x, width4).at[cell + offsets].get(mode="promise_in_bounds")
+  return rows.reshape(rows.shape[:-1] + (4, width4 // 4))
+
+
+def _stacked_forward(features: jax.Array, uv: jax.Array) -> jax.Array:
+  height, width = features.shape[1:3]
+  cell, weights, _ = _cells_and_weights(uv, height, width)
+  corners = _stacked_rows(corner_stacked_table(features), cell)
+  return _combine(corners, weights, features.dtype)
+
+
+@jax.custom_vjp
+def _stacked_sample_custom_vjp(features: jax.Array, uv: jax.Array) -> jax.Array:
+  return _stacked_forward(features, uv)
+
+
+def _stacked_sample_fwd(features, uv):
+  # Residuals are the inputs only (the map is tiny, uv is kept anyway): the (..., 4, C)
+  # corners are gathered again in the backward pass instead of being stored.
+  return _stacked_forward(features, uv), (features, uv)
+
+
+def _stacked_sample_bwd(residuals, grad_out):
+  features, uv = residuals
+  batch, height, width, channels = features.shape
+  acc_dtype = jnp.promote_types(features.dtype, uv.dtype)
+  cell, weights, (slope_u, slope_v) = _cells_and_weights(uv, height, width)
+  g = grad_out.astype(acc_dtype)
+  # Feature gradient: ONE scatter-add of a contiguous 4C row per sample, always in (at
+  # least) float32; a bfloat16 scatter-add is both inexact over thousands of samples per
+  # pixel and, on the H100, ~10x slower (session note on issue 2).
+  rows = (weights.astype(acc_dtype)[..., :, None] * g[..., None, :]).reshape(cell.shape + (4 * channels,))
+  cells = (height + 1) * (width + 1)
+  offsets = (jnp.arange(batch, dtype=jnp.int32) * cells).reshape((batch,) + (1,) * (cell.ndim - 1))
+  grad_table = (
+    jnp.zeros((batch * cells, 4 * channels), acc_dtype).at[cell + offsets].add(rows, mode="promise_in_bounds")
+  )
+  grad_features = _unstack_corner_gradient(
+    grad_table.reshape(batch, height + 1, width + 1, 4 * channels), channels
+  )
+  # uv gradient: dL/dw_k = <g, corner_k>, then through the bilinear weights.
+  corners = _stacked_rows(corner_stacked_table(features), cell).astype(acc_dtype)
+  grad_weights = jnp.sum(corners * g[..., None, :], axis=-1)  # (B, ..., 4)
+  grad_uv = jnp.stack(
+    [
+      jnp.sum(grad_weights * slope_u.astype(acc_dtype), -1),
+      jnp.sum(grad_weights * slope_v.astype(acc_dtype), -1),
+    ],
+    axis=-1,
+  )
+  return grad_features.astype(features.dtype), grad_uv.astype(uv.dtype)
+
+
+_stacked_sample_custom_vjp.defvjp(_stacked_sample_fwd, _stacked_sample_bwd)
+
+
+def bilinear_sample_batched_stacked(
+  features: jax.Array, uv: jax.Array, custom_gradient: bool = True
+) -> jax.Array:
+  """``bilinear_sample_batched`` from a corner-stacked table: one 4C-wide gather per sample.
+
+  Same values and convention as ``bilinear_sample_batched`` (zeros outside, pixel centres
+  at +0.5). The map is first packed by ``corner_stacked_table`` into (B, H + 1, W + 1, 4C)
+  (4x the map, still tiny: 71 MB for the 512 float32 head maps of the paper config), so
+  each sample reads its four corners as ONE contiguous row (4C values, 128 bytes for
+  C = 8 float32) addressed by one index, instead of four C-wide rows addressed by a
+  (..., 4) index array.
+
+  With ``custom_gradient=True`` (default) the backward pass is hand-written:
+    * feature gradient: one scatter-add of the 4C-wide weighted cotangent rows into the
+      stacked table, in float32 (float64 under x64) whatever the map dtype, then the
+      transpose of the packing (four shifted slices of a (B, H + 1, W + 1, 4C) array).
+      Each stacked cell receives only the samples whose top-left corner it is, so the
+      atomic updates of neighbouring samples spread over 4x as many addresses.
+    * uv gradient: the corners are gathered again and contracted with the cotangent;
+      nothing sample-sized is kept from the forward pass (the residuals are the inputs).
+  Only reverse mode is defined then (``jax.custom_vjp``); ``custom_gradient=False`` uses
+  autodiff of the same forward (forward mode works, the scatter-add runs in the map's
+  dtype and XLA decides what to keep).
+
+  Args:
+    features: (B, H, W, C) floating feature maps.
+    uv: (B, ..., 2) sample points for map b in ``uv[b]`` (pixel-centre convention).
+    custom_gradient: hand-written backward pass (True) or autodiff (False).
+
+  Returns:
+    (B, ..., C) sampled features, in the features' dtype.
+  """
+  features = jnp.asarray(features)
+  uv = jnp.asarray(uv)
+  _check_features(features, 4, "bilinear_sample_batched_stacked", "(B, H, W, C)")
+  if uv.ndim < 2 or uv.shape[-1] != 2 or uv.shape[0] != features.shape[0]:
+    raise ValueError(
+      f"bilinear_sample_batched_stacked: uv must have shape (B, ..., 2) with B = "
+      f"{features.shape[0]} (from features {features.shape}); got shape {uv.shape}"
+    )
+  batch, height, width, _ = features.shape
+  if batch * (height + 1) * (width + 1) >= 2**31:
+    raise ValueError(
+      f"bilinear_sample_batched_stacked: B * (H + 1) * (W + 1) must be < 2**31 for int32 "
+      f"indices; got features shape {features.shape}"
+    )
+  uv = uv.astype(jnp.promote_types(uv.dtype, jnp.float32))
+  if custom_gradient:
+    return _stacked_sample_custom_vjp(features, uv)
+  return _stacked_forward(features, uv)

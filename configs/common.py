@@ -42,6 +42,10 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
   # Trades memory for time; e.g. 8 at batch 64 (one ad-hoc H100 run of the volume encoder alone:
   # ~10 GiB less for ~4% more time; not yet a bench/ figure).
   c.volume.attention_batch_chunk = ml_collections.FieldReference(None, field_type=int)
+  # Bilinear-sampling formulation of the deformable attention (vdp_jax/models/volume.py SAMPLERS):
+  # "gather" (one gather of the 4 corner rows) or "stacked" (one row of a corner-stacked table,
+  # float32 scatter-add in a custom VJP); same values, the speed is a bench/ question.
+  c.volume.sampler = "gather"
 
   c.tokens = ml_collections.ConfigDict()
   c.tokens.num_tokens = 200  # N

@@ -209,15 +209,17 @@ def as_jax(value, ref, valid, offsets, weights):
   return f32(value), f32(ref), jnp.asarray(valid), f32(offsets), f32(weights)
 
 
-@pytest.mark.parametrize("batch_chunk", [None, 2])
-def test_attention_matches_numpy_bruteforce(batch_chunk):
+@pytest.mark.parametrize("batch_chunk,sampler", [(None, "gather"), (2, "gather"), (2, "stacked")])
+def test_attention_matches_numpy_bruteforce(batch_chunk, sampler):
   """The pure function with random offsets/weights, several heads and points, partial
   visibility; a query seen by no view gets exactly zero. batch_chunk=2 on a batch of 3
-  runs one lax.map chunk plus the remainder."""
+  runs one lax.map chunk plus the remainder; both sampler formulations."""
   value, ref, valid, offsets, weights = inputs = attention_inputs()
   b, v, n = valid.shape
   heads, head_dim = value.shape[-2:]
-  attend = jax.jit(functools.partial(volume.multiview_deformable_attention, batch_chunk=batch_chunk))
+  attend = jax.jit(
+    functools.partial(volume.multiview_deformable_attention, batch_chunk=batch_chunk, sampler=sampler)
+  )
   out, seen = attend(*as_jax(*inputs))
 
   expected = np.zeros((b, n, heads, head_dim))
@@ -247,8 +249,21 @@ def test_batch_chunked_attention_gradient_matches_unchunked():
   for g, g_chunked in zip(loss(None)(value, offsets, weights), loss(2)(value, offsets, weights)):
     assert np.abs(np.asarray(g)).max() > 0
     np.testing.assert_allclose(np.asarray(g_chunked), np.asarray(g), rtol=1e-5, atol=1e-5)
+
+  # The corner-stacked sampler's hand-written backward gives the same gradients.
+  def stacked_grads(value, offsets, weights):
+    def f(value, offsets, weights):
+      out, _ = volume.multiview_deformable_attention(value, ref, valid, offsets, weights, sampler="stacked")
+      return jnp.sum(out * cotangent)
+
+    return jax.jit(jax.grad(f, argnums=(0, 1, 2)))(value, offsets, weights)
+
+  for g, g_stacked in zip(loss(None)(value, offsets, weights), stacked_grads(value, offsets, weights)):
+    np.testing.assert_allclose(np.asarray(g_stacked), np.asarray(g), rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match="batch_chunk must be a positive integer"):
     volume.multiview_deformable_attention(value, ref, valid, offsets, weights, batch_chunk=0)
+  with pytest.raises(ValueError, match="sampler: expected one of"):
+    volume.multiview_deformable_attention(value, ref, valid, offsets, weights, sampler="pallas")
 
 
 @pytest.mark.parametrize("heads,points", [(1, 1), (2, 2)])

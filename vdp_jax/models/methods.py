@@ -22,8 +22,9 @@ same observation dict, so the data pipeline, trainer and evaluator do not know w
 camera matrices are checked for every method even where a 2D baseline does not use them.
 
 The 2D baselines have no spatial tokens: ``hasattr(policy, "token_weights")`` is False for them,
-and their loss metrics are ``diffusion_loss`` only. Both use the horizons of Diffusion Policy's
-image configs (obs 2, action 16, execute 8), which are already the config defaults.
+their loss metrics are ``diffusion_loss`` only, and they reject a non-default ``config.ablation``
+(Table IV ablates VolumeDP's encoder; BC keeps it, so the ablations apply to BC). All methods use
+the horizons of Diffusion Policy's image configs (obs 2, action 16, execute 8), the config defaults.
 
 Diffusion Policy details (from ``diffusion_unet_hybrid_image_policy.py`` with
 ``obs_as_global_cond=True`` and robomimic's observation encoder): one encoder per camera
@@ -245,7 +246,8 @@ class BCPolicy(VolumeDPPolicy):
       rng: unused (the regression is deterministic); kept for the shared interface.
 
     Returns:
-      (loss scalar, metrics dict with bc_loss, aux_loss, aux_mask_fraction).
+      (loss scalar, metrics dict with bc_loss, and aux_loss, aux_mask_fraction where the aux term
+      applies: learned token weights and tokens.aux_weight > 0).
     """
     del rng
     self._check_static(batch)

@@ -166,6 +166,7 @@ class VolumeDPModel(nn.Module):
         ffn_dim=c.volume.ffn_dim,
         remat=c.volume.remat,
         attention_batch_chunk=c.volume.attention_batch_chunk,
+        sampler=c.volume.get("sampler", "gather"),
         dtype=dtype,
       )
     if ablation.conditioning == "conv":

@@ -69,10 +69,12 @@ maps to world points and ``voxel_point_counts`` counts them per voxel.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Sequence
 
 import flax.linen as nn
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -128,6 +130,10 @@ def ring_offset_init(num_heads: int, num_points: int):
   return init
 
 
+# Sampler formulations of the deformable attention (config volume.sampler).
+SAMPLERS = ("gather", "stacked")
+
+
 def multiview_deformable_attention(
   value: jax.Array,
   reference_uv: jax.Array,
@@ -135,6 +141,7 @@ def multiview_deformable_attention(
   offsets: jax.Array,
   attention_weights: jax.Array,
   batch_chunk: int | None = None,
+  sampler: str = "gather",
 ) -> tuple[jax.Array, jax.Array]:
   """Deformable sampling around each query's reference point, averaged over valid views.
 
@@ -159,6 +166,9 @@ def multiview_deformable_attention(
     offsets: (B, N, heads, points, 2) sampling offsets in feature pixels (shared by views).
     attention_weights: (B, N, heads, points) weights (normally softmax over points).
     batch_chunk: samples per chunk, or None to process the whole batch at once.
+    sampler: "gather" (``sampling.bilinear_sample_batched``: one gather of the 4 corner
+      rows) or "stacked" (``sampling.bilinear_sample_batched_stacked``: one 4 Ch-wide row of
+      a corner-stacked table, float32 scatter-add in a hand-written backward). Same values.
 
   Returns:
     out: (B, N, heads, Ch) view-averaged attention output (zero where no view is valid),
@@ -190,27 +200,28 @@ def multiview_deformable_attention(
 
   if batch_chunk is not None and batch_chunk < 1:
     raise ValueError(f"batch_chunk must be a positive integer or None, got {batch_chunk}")
+  if sampler not in SAMPLERS:
+    raise ValueError(f"sampler: expected one of {SAMPLERS}, got {sampler!r}")
   args = (value, reference_uv, valid, offsets, attention_weights)
+  core = functools.partial(_deformable_attention_core, sampler=sampler)
   if batch_chunk is None or batch_chunk >= b:
-    return _deformable_attention_core(*args)
+    return core(*args)
   num_chunks = b // batch_chunk
   full = num_chunks * batch_chunk
   chunks = tuple(a[:full].reshape((num_chunks, batch_chunk) + a.shape[1:]) for a in args)
   # The loop already keeps XLA from merging the backward recomputation with the forward
   # pass, so checkpoint's CSE barrier is not needed (and costs fusion).
-  out, seen = jax.lax.map(
-    jax.checkpoint(lambda xs: _deformable_attention_core(*xs), prevent_cse=False), chunks
-  )
+  out, seen = jax.lax.map(jax.checkpoint(lambda xs: core(*xs), prevent_cse=False), chunks)
   out = out.reshape((full,) + out.shape[2:])
   seen = seen.reshape((full,) + seen.shape[2:])
   if full < b:
-    rest_out, rest_seen = _deformable_attention_core(*(a[full:] for a in args))
+    rest_out, rest_seen = core(*(a[full:] for a in args))
     out = jnp.concatenate([out, rest_out], axis=0)
     seen = jnp.concatenate([seen, rest_seen], axis=0)
   return out, seen
 
 
-def _deformable_attention_core(value, reference_uv, valid, offsets, attention_weights):
+def _deformable_attention_core(value, reference_uv, valid, offsets, attention_weights, sampler="gather"):
   """``multiview_deformable_attention`` on one (chunk of the) batch, shapes checked."""
   b, v, fh, fw, heads, head_dim = value.shape
   n = reference_uv.shape[2]
@@ -224,7 +235,11 @@ def _deformable_attention_core(value, reference_uv, valid, offsets, attention_we
   ref = reference_uv.astype(jnp.float32)[:, :, None, :, None, :]  # (B, V, 1, N, 1, 2)
   delta = jnp.transpose(offsets.astype(jnp.float32), (0, 2, 1, 3, 4))[:, None]
   locations = (ref + delta).reshape(b * v * heads, n, points, 2)  # built in this layout
-  samples = sampling.bilinear_sample_batched(maps, locations)  # (B*V*heads, N, P, Ch)
+  # Looked up at trace time (not bound at import) so bench/sampling.py can swap formulations.
+  sample_fn = (
+    sampling.bilinear_sample_batched if sampler == "gather" else sampling.bilinear_sample_batched_stacked
+  )
+  samples = sample_fn(maps, locations)  # (B*V*heads, N, P, Ch)
   samples = samples.reshape(b, v, heads, n, points, head_dim)
 
   valid_f = valid.astype(jnp.float32)
@@ -378,6 +393,7 @@ class DeformableCrossAttention(nn.Module):
     num_points: sampling points per head (per view).
     batch_chunk: samples per chunk of the sampling (``multiview_deformable_attention``),
       None for the whole batch at once.
+    sampler: sampler formulation, "gather" or "stacked" (``multiview_deformable_attention``).
     dtype: compute dtype of the value/output projections (offsets/weights are float32).
     param_dtype: parameter dtype.
   """
@@ -386,6 +402,7 @@ class DeformableCrossAttention(nn.Module):
   num_heads: int = 4
   num_points: int = 4
   batch_chunk: int | None = None
+  sampler: str = "gather"
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
@@ -430,7 +447,7 @@ class DeformableCrossAttention(nn.Module):
     weights = jax.nn.softmax(logits.reshape(b, n, heads, points), axis=-1)
 
     out, seen = multiview_deformable_attention(
-      value, reference_uv, valid, offsets, weights, batch_chunk=self.batch_chunk
+      value, reference_uv, valid, offsets, weights, batch_chunk=self.batch_chunk, sampler=self.sampler
     )
     out = out.reshape(b, n, self.channels).astype(self.dtype)
     # Projecting the view average equals averaging per-view projections (linear) at 1/V
@@ -452,6 +469,7 @@ class VolumeEncoderLayer(nn.Module):
   num_points: int = 4
   ffn_dim: int = 128
   batch_chunk: int | None = None
+  sampler: str = "gather"
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
@@ -476,6 +494,7 @@ class VolumeEncoderLayer(nn.Module):
       num_heads=self.num_heads,
       num_points=self.num_points,
       batch_chunk=self.batch_chunk,
+      sampler=self.sampler,
       dtype=self.dtype,
       param_dtype=self.param_dtype,
       name="cross_attention",
@@ -511,6 +530,7 @@ class VolumeEncoder(nn.Module):
     attention_batch_chunk: sample the cross-attention this many batch elements at a
       time (``multiview_deformable_attention``), None for all at once. Bounds the
       largest intermediates (module docstring) by the chunk instead of the batch.
+    sampler: "gather" | "stacked" formulation of the bilinear sampling (same values).
     dtype: compute dtype (value/output projections, FFN, norms).
     param_dtype: parameter dtype.
   """
@@ -525,6 +545,7 @@ class VolumeEncoder(nn.Module):
   num_pos_freqs: int = 6
   remat: bool = False
   attention_batch_chunk: int | None = None
+  sampler: str = "gather"
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
@@ -592,6 +613,7 @@ class VolumeEncoder(nn.Module):
         num_points=self.num_points,
         ffn_dim=ffn_dim,
         batch_chunk=self.attention_batch_chunk,
+        sampler=self.sampler,
         dtype=self.dtype,
         param_dtype=self.param_dtype,
         name=f"layer_{layer}",

@@ -92,7 +92,9 @@ def run_name(point: dict[str, Any]) -> str:
 
 
 def format_value(value: Any) -> str:
-  return repr(value) if isinstance(value, (tuple, list, str)) else str(value)
+  """A --config.field=VALUE text: tuples/lists as Python literals, strings bare (config_flags
+  keeps quotes of a str field, so repr would give the value "'ddim'")."""
+  return repr(value) if isinstance(value, (tuple, list)) else str(value)
 
 
 def build_runs(

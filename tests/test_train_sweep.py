@@ -122,3 +122,12 @@ def test_local_sweep_runs_each_point_and_summarises(tmp_path_factory, tmp_path):
   log = (tmp_path / "seed=1" / "train.log").read_text().splitlines()
   final = json.loads([line for line in log if line.startswith('{"step"')][-1])
   assert final["step"] == 1 and final["stopped"] == "done"
+
+
+def test_string_overrides_are_passed_bare():
+  """config_flags keeps quotes of a str field: --config.eval.sampler='ddpm' would set "'ddpm'"."""
+  runs = sweep.build_runs(
+    "configs/mjx.py:poke_cube", "/tmp/w", [("eval.sampler", ["ddpm"])], {"data.paths": ("a",)}, "none", None, None
+  )
+  argv = runs[0]["argv"]
+  assert "--config.eval.sampler=ddpm" in argv and "--config.data.paths=('a',)" in argv

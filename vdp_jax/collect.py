@@ -8,6 +8,10 @@ camera matrices and the task's instruction text.
 
     python -m vdp_jax.collect --task=poke_cube --episodes=50 --dst=/tmp/poke_cube_demos \
         --image_size=96 --batch_size=16
+
+``--depth`` also writes ``observation/depth_<cam>`` per step for the GT-depth ablation (Table IV e):
+float32 (H, W) camera z in metres as the renderer computes it (0 = no hit), pixel-aligned with
+``image_<cam>`` under ``intrinsics_<cam>``, stored losslessly as a tensor (images are JPEG).
 """
 
 from __future__ import annotations

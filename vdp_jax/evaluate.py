@@ -51,6 +51,7 @@ class _FixedSampler:
 
   def __init__(self, policy, num_steps: int, sampler: str):
     self.policy, self.num_steps, self.sampler = policy, num_steps, sampler
+    self.obs_keys = tuple(getattr(policy, "obs_keys", ()))  # the evaluator feeds depth if it is read
 
   def sample_actions(self, params, obs, rng):
     return self.policy.sample_actions(params, obs, rng, num_steps=self.num_steps, sampler=self.sampler)
@@ -87,7 +88,11 @@ def load_checkpoint_policy(directory: str, args: argparse.Namespace):
       f"--image_size {size}: the policy in {directory} was trained on {tuple(config.model.image_hw)} images"
     )
   env = envs.make(
-    task, image_hw=image_hw, wrist_camera=config.model.num_cameras > 1, episode_length=args.episode_length
+    task,
+    image_hw=image_hw,
+    wrist_camera=config.model.num_cameras > 1,
+    episode_length=args.episode_length,
+    depth=rollout.needs_depth(policy),  # GT-depth ablation: the policy reads observation['depth']
   )
   eval_config = rollout.EvalConfig(
     num_episodes=args.episodes,

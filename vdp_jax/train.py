@@ -128,6 +128,7 @@ def make_loader(config: ml_collections.ConfigDict, mesh, start_batch: int = 0) -
     frames=transforms.FrameConfig(
       image_hw=tuple(config.model.image_hw), augment=d.augment, shift_pad=d.shift_pad, crop_scale=d.crop_scale
     ),
+    depth=config.model.ablation.token_selection == "depth",  # GT-depth ablation (Table IV e)
   )
   loader_config = loader_lib.LoaderConfig(
     batch_size=config.batch_size,
@@ -230,7 +231,10 @@ class MJXEvaluator:
     self.writer = writer
     self.videos = int(c.videos)
     self.env = envs.make(
-      c.task, image_hw=tuple(config.model.image_hw), wrist_camera=config.model.num_cameras > 1
+      c.task,
+      image_hw=tuple(config.model.image_hw),
+      wrist_camera=config.model.num_cameras > 1,
+      depth=rollout.needs_depth(policy),  # GT-depth ablation: the policy reads observation['depth']
     )
     cameras = tuple(x for x in config.data.cameras if x)
     if tuple(self.env.camera_names) != cameras:
@@ -252,6 +256,8 @@ class MJXEvaluator:
     num_steps, sampler = int(c.num_inference_steps), c.sampler
 
     class _Sampler:
+      obs_keys = tuple(getattr(policy, "obs_keys", ()))  # so the evaluator feeds depth if it is read
+
       def sample_actions(self, params, obs, rng):
         return policy.sample_actions(params, obs, rng, num_steps=num_steps, sampler=sampler)
 

@@ -261,6 +261,15 @@ class Loader:
           f"{dataset.path}: cameras {dataset.cameras} differ from {first.path}'s "
           f"{first.cameras}; set SampleConfig.cameras to cameras every dataset has"
         )
+      if self.config.sample.depth:
+        observation = dataset.features["steps"]["observation"].keys()
+        for cam in cameras or dataset.cameras:
+          if f"depth_{cam}" not in observation:
+            raise ValueError(
+              f"{dataset.path}: no key 'steps/observation/depth_{cam}' (float32 (H, W) metres), which "
+              "SampleConfig.depth=True (the GT-depth ablation) needs; collect the data with "
+              "`python -m vdp_jax.collect --depth` or convert it with depth"
+            )
       dims.add(dataset.features["steps"]["language_embedding"].shape)
     if len(dims) > 1:
       raise ValueError(
@@ -341,7 +350,10 @@ class Loader:
     if config.worker_type == "thread":
       executor = concurrent.futures.ThreadPoolExecutor(config.num_workers, thread_name_prefix="vdp_loader")
       slots = [np.empty(slot_shape, np.uint8) for _ in range(num_slots)]
-      submit = lambda rows, positions, k: executor.submit(self._builder.build_into, rows, slots[k], positions)
+      thread_slots = slots
+      submit = lambda rows, positions, k: executor.submit(
+        self._builder.build_into, rows, thread_slots[k], positions
+      )
     else:
       shm = "/dev/shm" if os.path.isdir("/dev/shm") else tempfile.gettempdir()
       slot_paths = [

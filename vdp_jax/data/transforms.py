@@ -18,6 +18,9 @@ A sample (one time step t of one episode) is the policy's observation plus train
     action_pad_mask    bool    (Ha,)                    False past the episode end (last action repeated)
     aux_points         float32 (K, 3)                   eef positions where the gripper opens / closes
     aux_points_valid   bool    (K,)
+    depth              float32 (T_obs, Ncam, H, W)      only with SampleConfig.depth (GT-depth
+                                                        ablation, Table IV e): camera z in metres,
+                                                        0 = no hit, pixel-aligned with images
 
 Masks follow octo's convention: True marks a real entry.
 """
@@ -242,6 +245,56 @@ def crop(
   return out, geometry.crop_intrinsics(np.asarray(intrinsics, np.float32), top, left)
 
 
+def resize_depth(depth: np.ndarray, new_hw: Sequence[int]) -> np.ndarray:
+  """Nearest-neighbour resize of depth maps (never interpolated: a blend of a foreground and a
+  background depth across an edge is a point on neither surface).
+
+  Output pixel centre v' = i' + 0.5 maps to input v = v' H / H' (the map of
+  ``geometry.resize_intrinsics``, as for the images); the output takes the input pixel that
+  contains it, row floor(v) (a centre exactly on a pixel border takes the later pixel).
+
+  Args:
+    depth: (N, H, W) float.
+    new_hw: (H', W').
+
+  Returns:
+    (N, H', W') float32.
+  """
+  new_h, new_w = (int(s) for s in new_hw)
+  height, width = depth.shape[1:3]
+  depth = np.asarray(depth, np.float32)
+  if (height, width) == (new_h, new_w):
+    return depth
+  rows = np.minimum(((np.arange(new_h) + 0.5) * height / new_h).astype(np.int64), height - 1)  # (H',)
+  cols = np.minimum(((np.arange(new_w) + 0.5) * width / new_w).astype(np.int64), width - 1)  # (W',)
+  return depth[:, rows[:, None], cols[None, :]]
+
+
+def crop_depth(depth: np.ndarray, top: int, left: int, crop_hw: Sequence[int]) -> np.ndarray:
+  """Crops (N, H, W) depth maps with the window of ``crop``; where the window sticks out of the
+  map the depth is 0 ("no hit"), not replicated as the image edges are: a replicated depth
+  unprojected along the shifted pixel's ray would invent a surface point.
+
+  Returns:
+    (N, h, w) float32.
+  """
+  height, width = depth.shape[1:3]
+  crop_h, crop_w = (int(s) for s in crop_hw)
+  top, left = int(top), int(left)
+  row_in, row_end = max(top, 0), min(top + crop_h, height)
+  col_in, col_end = max(left, 0), min(left + crop_w, width)
+  if row_in >= row_end or col_in >= col_end:
+    raise ValueError(
+      f"crop_depth: window rows [{top}, {top + crop_h}) x cols [{left}, {left + crop_w}) does not "
+      f"overlap the ({height}, {width}) depth map"
+    )
+  out = np.zeros((depth.shape[0], crop_h, crop_w), np.float32)  # (N, h, w)
+  out[:, row_in - top : row_end - top, col_in - left : col_end - left] = depth[
+    :, row_in:row_end, col_in:col_end
+  ]
+  return out
+
+
 @dataclasses.dataclass(frozen=True)
 class FrameConfig:
   """Per-frame processing of one sample.
@@ -267,6 +320,26 @@ class FrameConfig:
       raise ValueError(f"FrameConfig.crop_scale must be in (0, 1]; got {self.crop_scale}")
 
 
+def _draw_windows(
+  config: FrameConfig, in_hw: Sequence[int], rng: np.random.Generator | None
+) -> tuple[tuple[int, int, int, int] | None, tuple[int, int] | None]:
+  """The random windows of one sample's frames of one camera: the crop (top, left, h, w) on the
+  input before the resize ("crop"), or the shift (top, left) after it ("shift"); None if unused."""
+  augment = config.augment if rng is not None else "none"
+  if augment == "crop":
+    height, width = (int(s) for s in in_hw)
+    crop_h = max(1, int(round(height * config.crop_scale)))
+    crop_w = max(1, int(round(width * config.crop_scale)))
+    top = int(rng.integers(0, height - crop_h + 1))
+    left = int(rng.integers(0, width - crop_w + 1))
+    return (top, left, crop_h, crop_w), None
+  if augment == "shift":
+    pad = config.shift_pad
+    top, left = (int(v) for v in rng.integers(-pad, pad + 1, size=2))
+    return None, (top, left)
+  return None, None
+
+
 def process_frames(
   images: np.ndarray, intrinsics: np.ndarray, config: FrameConfig, rng: np.random.Generator | None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -282,21 +355,53 @@ def process_frames(
   Returns:
     images (N, H', W', 3) uint8 and intrinsics (N, 3, 3) float32 at config.image_hw.
   """
-  out_h, out_w = config.image_hw
-  augment = config.augment if rng is not None else "none"
-  if augment == "crop":
-    height, width = images.shape[1:3]
-    crop_h = max(1, int(round(height * config.crop_scale)))
-    crop_w = max(1, int(round(width * config.crop_scale)))
-    top = int(rng.integers(0, height - crop_h + 1))
-    left = int(rng.integers(0, width - crop_w + 1))
+  images, intrinsics, _ = process_frames_with_depth(images, None, intrinsics, config, rng)
+  return images, intrinsics
+
+
+def process_frames_with_depth(
+  images: np.ndarray,
+  depth: np.ndarray | None,
+  intrinsics: np.ndarray,
+  config: FrameConfig,
+  rng: np.random.Generator | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+  """``process_frames`` that also takes the camera's depth maps through the same windows.
+
+  Depth is resized nearest-neighbour (``resize_depth``) and is 0 where a shift window leaves the
+  map (``crop_depth``), so every depth pixel stays on the ray of its pixel under the returned
+  intrinsics (the GT-depth ablation unprojects it with them).
+
+  Args:
+    images: (N, H, W, 3) uint8 decoded frames of one camera.
+    depth: (N, H, W) float metres of the same frames, or None.
+    intrinsics: (N, 3, 3).
+    config: FrameConfig.
+    rng: numpy Generator for augmentation (None: no augmentation).
+
+  Returns:
+    images (N, H', W', 3) uint8, intrinsics (N, 3, 3) float32 and depth (N, H', W') float32 (None
+    if depth is None) at config.image_hw.
+  """
+  out_hw = tuple(int(s) for s in config.image_hw)
+  if depth is not None and tuple(depth.shape) != tuple(images.shape[:3]):
+    raise ValueError(
+      f"depth: expected (N, H, W) = {tuple(images.shape[:3])} to match the images, got {tuple(depth.shape)}"
+    )
+  crop_window, shift = _draw_windows(config, images.shape[1:3], rng)
+  if crop_window is not None:
+    top, left, crop_h, crop_w = crop_window
     images, intrinsics = crop(images, intrinsics, top, left, (crop_h, crop_w))
-  images, intrinsics = resize(images, intrinsics, (out_h, out_w))
-  if augment == "shift":
-    pad = config.shift_pad
-    top, left = (int(v) for v in rng.integers(-pad, pad + 1, size=2))
-    images, intrinsics = crop(images, intrinsics, top, left, (out_h, out_w))
-  return images, np.asarray(intrinsics, np.float32)
+    if depth is not None:
+      depth = crop_depth(depth, top, left, (crop_h, crop_w))
+  images, intrinsics = resize(images, intrinsics, out_hw)
+  if depth is not None:
+    depth = resize_depth(depth, out_hw)
+  if shift is not None:
+    images, intrinsics = crop(images, intrinsics, shift[0], shift[1], out_hw)
+    if depth is not None:
+      depth = crop_depth(depth, shift[0], shift[1], out_hw)
+  return images, np.asarray(intrinsics, np.float32), depth
 
 
 # --------------------------------------------------------------------------- one sample
@@ -312,6 +417,8 @@ class SampleConfig:
     action_horizon: actions per chunk (16).
     max_aux_points: K for aux_points.
     frames: per-frame processing.
+    depth: also stack the episode's ``depth_<cam>`` into ``depth`` (T_obs, Ncam, H, W), through
+      the same frame windows as the images (GT-depth ablation); the dataset must have them.
   """
 
   cameras: tuple[str, ...] | None = None
@@ -319,6 +426,7 @@ class SampleConfig:
   action_horizon: int = 16
   max_aux_points: int = 8
   frames: FrameConfig = FrameConfig()
+  depth: bool = False
 
 
 def make_sample(
@@ -351,20 +459,29 @@ def make_sample(
     aux = aux_points(obs["state"], config.max_aux_points)
   cameras = config.cameras or sorted(k[len("image_") :] for k in obs if k.startswith("image_"))
   frames = windows["obs_index"][step]  # (T_obs,)
-  images, intrinsics, extrinsics = [], [], []
+  images, intrinsics, extrinsics, depths = [], [], [], []
   for cam in cameras:
     if f"image_{cam}" not in obs:
       raise KeyError(
         f"camera {cam!r} not in the episode (has {sorted(k for k in obs if k.startswith('image_'))})"
       )
+    if config.depth and f"depth_{cam}" not in obs:
+      raise KeyError(
+        f"key 'steps/observation/depth_{cam}' not in the episode (SampleConfig.depth=True needs "
+        f"per-step depth of every camera; the episode has {sorted(k for k in obs if k.startswith('depth_'))})"
+      )
     stored = obs[f"image_{cam}"]
     picked = decode_frames(stored[frames]) if stored.dtype == object else stored[frames]
-    ims, ks = process_frames(picked, obs[f"intrinsics_{cam}"][frames], config.frames, rng)
+    depth = obs[f"depth_{cam}"][frames] if config.depth else None  # (T_obs, H, W)
+    ims, ks, depth = process_frames_with_depth(
+      picked, depth, obs[f"intrinsics_{cam}"][frames], config.frames, rng
+    )
     images.append(ims)
     intrinsics.append(ks)
     extrinsics.append(obs[f"extrinsics_{cam}"][frames])
+    depths.append(depth)
   chunk = windows["action_index"][step]  # (Ha,)
-  return {
+  sample = {
     "images": np.stack(images, 1),  # (T_obs, Ncam, H, W, 3)
     "intrinsics": np.stack(intrinsics, 1).astype(np.float32),  # (T_obs, Ncam, 3, 3)
     "extrinsics": np.stack(extrinsics, 1).astype(np.float32),  # (T_obs, Ncam, 4, 4)
@@ -376,3 +493,6 @@ def make_sample(
     "aux_points": aux[0],  # (K, 3)
     "aux_points_valid": aux[1],  # (K,)
   }
+  if config.depth:
+    sample["depth"] = np.stack(depths, 1)  # (T_obs, Ncam, H, W) float32
+  return sample

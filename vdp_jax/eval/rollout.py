@@ -9,6 +9,10 @@ A policy is any object with ``sample_actions(params, obs, rng) -> actions (B, ho
 taking the observation dict of the shared conventions:
     images uint8 (B, T, Ncam, H, W, 3), intrinsics (B, T, Ncam, 3, 3), extrinsics
     (B, T, Ncam, 4, 4), state (B, T, 8), language_embedding (B, D).
+A policy whose ``obs_keys`` (the keys it reads, as ``VolumeDPPolicy.obs_keys``) include ``depth``
+(the GT-depth ablation, Table IV e) also gets depth float32 (B, T, Ncam, H, W), the renderer's
+camera z in metres (0 = no hit); the env must then be built with ``EnvConfig.depth=True``.
+Wrappers around such a policy forward its ``obs_keys``.
 Privileged policies (the scripted expert) set ``privileged = True`` and also receive the
 batched env ``State`` as ``env_state=``. Episodes stop changing after their first success.
 """
@@ -90,18 +94,44 @@ class RandomPolicy:
     return jax.random.uniform(rng, (batch, self.horizon, 7), minval=-1.0, maxval=1.0) * scale
 
 
+DEPTH_KEY = "depth"
+
+
+def needs_depth(policy: Any) -> bool:
+  """Whether ``policy`` reads observation['depth'] (its ``obs_keys`` name it)."""
+  return DEPTH_KEY in tuple(getattr(policy, "obs_keys", ()))
+
+
+def history_keys(env: envs.TabletopEnv, depth: bool = False) -> list[str]:
+  """Per-step env observation keys the evaluator keeps a T-frame history of."""
+  keys = ["state"] + [f"{k}_{c}" for c in env.camera_names for k in ("image", "intrinsics", "extrinsics")]
+  return keys + ([f"depth_{c}" for c in env.camera_names] if depth else [])
+
+
 def policy_observation(
-  env: envs.TabletopEnv, history: dict[str, jax.Array], language_embedding: jax.Array
+  env: envs.TabletopEnv, history: dict[str, jax.Array], language_embedding: jax.Array, depth: bool = False
 ) -> dict[str, jax.Array]:
-  """Stacks per-camera history (B, T, ...) into the policy observation dict."""
+  """Stacks per-camera history (B, T, ...) into the policy observation dict.
+
+  With ``depth``, also ``depth`` (B, T, Ncam, H, W) from the history's ``depth_<cam>`` (B, T, H, W).
+  """
   cams = env.camera_names
-  return {
+  obs = {
     "images": jnp.stack([history[f"image_{c}"] for c in cams], axis=2),
     "intrinsics": jnp.stack([history[f"intrinsics_{c}"] for c in cams], axis=2),
     "extrinsics": jnp.stack([history[f"extrinsics_{c}"] for c in cams], axis=2),
     "state": history["state"],
     "language_embedding": language_embedding,
   }
+  if depth:
+    missing = [f"depth_{c}" for c in cams if f"depth_{c}" not in history]
+    if missing:
+      raise ValueError(
+        f"policy_observation: depth=True needs history keys {missing} (B, T, H, W); build the env "
+        f"with EnvConfig.depth=True (envs.make(..., depth=True)); got keys {sorted(history)}"
+      )
+    obs[DEPTH_KEY] = jnp.stack([history[f"depth_{c}"] for c in cams], axis=2).astype(jnp.float32)
+  return obs
 
 
 def make_evaluator(
@@ -116,19 +146,27 @@ def make_evaluator(
   ``compiler_options`` go to ``jax.jit`` (tests use a low XLA optimisation level to compile
   faster on CPU).
 
+  The observations carry ``depth`` when the policy's ``obs_keys`` name it (``needs_depth``).
+
   Results: success (B,) bool, first_success (B,) int (-1 if never), nan (B,) bool,
   bad_action (B,) bool (policy produced non-finite actions), frames (steps, V, H, W, 3) uint8.
   """
   config.check()
   if not env.config.render:
     raise ValueError("make_evaluator: the env must render (EnvConfig.render=True) for policies")
+  depth = needs_depth(policy)
+  if depth and not env.config.depth:
+    raise ValueError(
+      f"make_evaluator: the policy reads observation['depth'] (obs_keys {tuple(policy.obs_keys)}), but "
+      f"env {env.name!r} does not render depth; build it with envs.make(..., depth=True)"
+    )
   batch, horizon, execute = config.num_episodes, config.horizon, config.execute
   num_chunks = -(-env.episode_length // execute)
   privileged = getattr(policy, "privileged", False)
   vstep = jax.vmap(env.step)
   video = min(config.video_episodes, batch)
   cam0 = f"image_{env.camera_names[0]}"
-  obs_keys = ["state"] + [f"{k}_{c}" for c in env.camera_names for k in ("image", "intrinsics", "extrinsics")]
+  obs_keys = history_keys(env, depth)
 
   def run(params, language_embedding):
     if language_embedding.shape != (text_dim,):
@@ -154,7 +192,7 @@ def make_evaluator(
 
     def chunk(carry, k_chunk):
       state, history, success, first, nan, bad, t = carry
-      obs = policy_observation(env, history, text)
+      obs = policy_observation(env, history, text, depth=depth)
       if privileged:
         actions = policy.sample_actions(params, obs, k_chunk, env_state=state)
       else:

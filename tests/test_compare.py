@@ -1,0 +1,502 @@
+"""launch/compare.py: method syntax, exact commands, aggregation, Table II text, plot, summary,
+restartable local runs with failures (a fake runner stands in for collect / train / evaluate)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import signal
+import sys
+import threading
+import time
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_spec = importlib.util.spec_from_file_location("compare", os.path.join(ROOT, "launch", "compare.py"))
+compare = importlib.util.module_from_spec(_spec)
+sys.modules["compare"] = compare  # dataclasses look their module up while the file executes
+_spec.loader.exec_module(compare)
+Method = compare.Method
+
+
+# ----------------------------------------------------------------------------- parsing
+def test_methods_and_named_variants_parse():
+  text = (
+    "volumedp,diffusion_policy,no_aux=model.tokens.aux_weight=0.0,"
+    "img=model.ablation.representation=image;config.model.tokens.aux_weight=0.0,"
+    "dp_small=diffusion_policy;model.unet.down_dims=(8, 16, 32),big-img=model.image_hw=(64,64)"
+  )
+  assert compare.parse_methods(text) == [
+    Method("volumedp", {"model.method": "volumedp"}),
+    Method("diffusion_policy", {"model.method": "diffusion_policy"}),
+    Method("no_aux", {"model.method": "volumedp", "model.tokens.aux_weight": 0.0}),
+    Method(
+      "img",
+      {"model.method": "volumedp", "model.ablation.representation": "image", "model.tokens.aux_weight": 0.0},
+    ),
+    Method("dp_small", {"model.method": "diffusion_policy", "model.unet.down_dims": (8, 16, 32)}),
+    Method("big-img", {"model.method": "volumedp", "model.image_hw": (64, 64)}),
+  ]
+  assert [m.label for m in compare.parse_methods("dit_block_policy,bc,x=bc")] == [
+    "DiT-Block Policy",
+    "BC",
+    "x",
+  ]
+
+
+@pytest.mark.parametrize(
+  "text, message",
+  [
+    ("", "empty"),
+    ("volumedp,,bc", "empty item"),
+    ("volumedp,", "empty item"),
+    ("ddpm", "unknown method 'ddpm'"),
+    ("model.tokens.aux_weight=0.0", "'model.tokens.aux_weight' is not a variant name"),
+    ("1st=model.tokens.aux_weight=0", "not a variant name"),
+    ("volumedp=model.tokens.aux_weight=0", "is a method's name"),
+    ("a=", "no overrides"),
+    ("a=model.method=ddpm", "model.method: unknown method 'ddpm'"),
+    ("a=wrong", "base method: unknown method 'wrong'"),
+    ("a=seed=3", "seed is set per run"),
+    ("a=data.paths=('x',)", "data.paths is set per run"),
+    ("a=model.unet.down_dims=(1,2", "unclosed bracket"),
+    ("a=model.x=1;;bc", "empty override"),
+    ("a=bad key=1", "is not a config field path"),
+    ("bc,bc", "more than once"),
+  ],
+)
+def test_bad_methods_are_named(text, message):
+  with pytest.raises(ValueError, match="--methods") as err:
+    compare.parse_methods(text)
+  assert message in str(err.value)
+
+
+@pytest.mark.parametrize(
+  "func, text, message",
+  [
+    ("parse_tasks", "poke_cube,lift", "--tasks: unknown task 'lift'"),
+    ("parse_tasks", "poke_cube,poke_cube", "more than once"),
+    ("parse_seeds", "0,x", "--seeds '0,x'"),
+    ("parse_seeds", "1,1", "distinct"),
+    ("parse_fixed_sets", ["seed=4"], "--set: seed is set per run"),
+    ("parse_fixed_sets", ["model.method=bc"], "--set model.method"),
+    ("parse_fixed_sets", ["batch_size"], "--set"),
+    ("parse_shard", "2/2", "--shard '2/2'"),
+    ("parse_shard", "1", "expected k/n"),
+  ],
+)
+def test_bad_tasks_seeds_and_sets_are_named(func, text, message):
+  with pytest.raises(ValueError) as err:
+    getattr(compare, func)(text)
+  assert message in str(err.value)
+
+
+def test_unknown_fields_and_mismatched_sizes_fail_before_running():
+  methods = compare.parse_methods("a=model.tokens.aux_wieght=0.0")
+  with pytest.raises(ValueError, match=r"--methods 'a'.*aux_wieght.*did you mean \['aux_weight'\]"):
+    compare.build_plan(methods, ["poke_cube"], [0], "/w")
+  with pytest.raises(ValueError, match=r"--set: cannot set config.bogus=1"):
+    compare.build_plan(compare.parse_methods("bc"), ["poke_cube"], [0], "/w", sets={"bogus": 1})
+  with pytest.raises(ValueError, match=r"total_steps=1.5"):
+    compare.build_plan(compare.parse_methods("a=total_steps=1.5"), ["poke_cube"], [0], "/w")
+  with pytest.raises(ValueError, match=r"--image_size 64: method 'bc' .* \(32, 32\)"):
+    compare.build_plan(compare.parse_methods("bc"), ["poke_cube"], [0], "/w", variant="tiny", image_size=64)
+  with pytest.raises(ValueError, match="--variant 'huge'"):
+    compare.build_plan(compare.parse_methods("bc"), ["poke_cube"], [0], "/w", variant="huge")
+  with pytest.raises(ValueError, match="--steps and --set total_steps"):
+    compare.build_plan(
+      compare.parse_methods("bc"), ["poke_cube"], [0], "/w", steps=5, sets={"total_steps": 6}
+    )
+
+
+# ----------------------------------------------------------------------------- commands
+def test_commands_of_one_point_exactly():
+  methods = compare.parse_methods("no_aux=model.tokens.aux_weight=0.0")
+  plan = compare.build_plan(
+    methods,
+    ["hook_cube"],
+    [1],
+    "/w",
+    variant="tiny",
+    sets={"batch_size": 8, "data.augment": "none"},
+    steps=50,
+    episodes=20,
+    eval_episodes=16,
+    collect_batch_size=8,
+    python="PY",
+  )
+  (dataset,) = plan.datasets
+  assert dataset["argv"] == [
+    "PY",
+    "-m",
+    "vdp_jax.collect",
+    "--task=hook_cube",
+    "--episodes=20",
+    "--dst=/w/data/hook_cube_32px_20ep",
+    "--image_size=32",
+    "--batch_size=8",
+    "--seed=0",
+  ]
+  (point,) = plan.points
+  assert point["train_argv"] == [
+    "PY",
+    "-m",
+    "vdp_jax.train",
+    "--config=configs/mjx.py:hook_cube,tiny",
+    "--workdir=/w/runs/no_aux/hook_cube/seed1",
+    "--config.seed=1",
+    "--config.data.paths=('/w/data/hook_cube_32px_20ep',)",
+    "--config.total_steps=50",
+    "--config.batch_size=8",
+    "--config.data.augment=none",
+    "--config.model.method=volumedp",
+    "--config.model.tokens.aux_weight=0.0",
+  ]
+  assert point["eval_argv"] == [
+    "PY",
+    "-m",
+    "vdp_jax.evaluate",
+    "--checkpoint=/w/runs/no_aux/hook_cube/seed1/checkpoints",
+    "--step=50",
+    "--episodes=16",
+    "--seed=1001",
+    "--out=/w/runs/no_aux/hook_cube/seed1/eval_final",
+  ]
+  assert point["report"] == "/w/runs/no_aux/hook_cube/seed1/eval_final/hook_cube_volumedp.json"
+
+
+def test_train_flags_give_the_intended_config(monkeypatch):
+  """The train argv, parsed by config_flags as vdp_jax.train does, sets every field as meant
+  (strings without quotes, tuples as tuples)."""
+  from absl import flags
+  from ml_collections import config_flags
+
+  methods = compare.parse_methods("dp=diffusion_policy;model.unet.down_dims=(8, 16, 32)")
+  (point,) = compare.build_plan(
+    methods, ["poke_cube"], [2], "/w", variant="tiny", sets={"data.augment": "crop"}, steps=7
+  ).points
+  monkeypatch.chdir(ROOT)
+  argv = ["train", point["train_argv"][3], *point["train_argv"][5:]]  # all but -m and --workdir
+  values = flags.FlagValues()
+  config_flags.DEFINE_config_file("config", None, "", flag_values=values, lock_config=True, sys_argv=argv)
+  values(argv)
+  c = values.config
+  assert (c.seed, c.total_steps, c.data.augment, c.model.method) == (2, 7, "crop", "diffusion_policy")
+  assert c.data.paths == ("/w/data/poke_cube_32px_100ep",) and c.model.unet.down_dims == (8, 16, 32)
+
+
+def test_image_size_comes_from_the_config_and_datasets_are_shared():
+  methods = compare.parse_methods("volumedp,bc,big=model.image_hw=(48, 48)")
+  plan = compare.build_plan(methods, ["poke_cube", "insert_peg"], [0, 1], "/w", variant="quickstart")
+  assert [(d["task"], d["image_size"]) for d in plan.datasets] == [
+    ("poke_cube", 64),
+    ("poke_cube", 48),
+    ("insert_peg", 64),
+    ("insert_peg", 48),
+  ]
+  assert len(plan.points) == 12 and {p["total_steps"] for p in plan.points} == {2000}
+  big = [p for p in plan.points if p["method"] == "big"]
+  assert {p["data_dir"] for p in big} == {"/w/data/poke_cube_48px_100ep", "/w/data/insert_peg_48px_100ep"}
+
+
+def test_print_mode_writes_the_script(capsys):
+  code = compare.main(
+    [
+      "--workdir=runs/c",
+      "--methods=volumedp,bc",
+      "--tasks=poke_cube",
+      "--seeds=0,1",
+      "--variant=tiny",
+      "--steps=10",
+      "--mode=print",
+      "--launcher=sbatch launch/slurm.sbatch",
+    ]
+  )
+  lines = capsys.readouterr().out.strip().splitlines()
+  assert code == 0 and len(lines) == 2 + 2 + 1 + 4 + 1 + 4 + 2
+  assert lines[1] == "export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-runs/c/jax_cache}"
+  assert lines[3].startswith("[ -d runs/c/data/poke_cube_32px_100ep ] || python -m vdp_jax.collect")
+  assert lines[5].startswith(
+    "sbatch launch/slurm.sbatch python -m vdp_jax.train --config=configs/mjx.py:poke_cube,tiny "
+    "--workdir=runs/c/runs/volumedp/poke_cube/seed0"
+  )
+  assert lines[10].startswith("python -m vdp_jax.evaluate --checkpoint=runs/c/runs/volumedp/poke_cube/seed0/")
+  assert lines[-1] == "python launch/compare.py --workdir=runs/c --summary_only"
+
+
+# ----------------------------------------------------------------------------- aggregation, table, plot
+def _rec(method, task, seed, status="done", rate=None, errors=()):
+  r = {"method": method, "task": task, "seed": seed, "status": status, "reason": ""}
+  if status == "done":
+    r.update(success_rate=rate, episodes=20, errors=list(errors))
+  return r
+
+
+RECORDS = [
+  _rec("volumedp", "poke_cube", 0, rate=0.5),
+  _rec("volumedp", "poke_cube", 1, rate=0.75),
+  _rec("volumedp", "poke_cube", 2, rate=1.0),
+  _rec("volumedp", "hook_cube", 0, rate=0.2),
+  _rec("volumedp", "hook_cube", 1, rate=0.4),
+  _rec("volumedp", "hook_cube", 2, status="failed"),
+  _rec("bc", "poke_cube", 0, rate=0.0),
+  _rec("bc", "poke_cube", 1, rate=0.0),
+  _rec("bc", "poke_cube", 2, rate=0.3),
+  *(_rec("bc", "hook_cube", s, status="pending") for s in range(3)),
+  _rec("no_aux", "poke_cube", 0, rate=0.6),
+  _rec("no_aux", "hook_cube", 0, rate=0.3, errors=["non-finite physics in episodes [3]"]),
+]
+METHODS = [
+  Method("bc", {"model.method": "bc"}),
+  Method("volumedp", {"model.method": "volumedp"}),
+  Method("no_aux", {"model.method": "volumedp", "model.tokens.aux_weight": 0.0}),
+]
+TASKS = ["poke_cube", "hook_cube"]
+
+
+def test_aggregate_mean_std_and_average_by_hand():
+  summary = compare.aggregate(RECORDS, [m.name for m in METHODS], TASKS)
+  vdp, bc = summary["cells"]["volumedp"], summary["cells"]["bc"]
+  # poke: (0.5 + 0.75 + 1.0) / 3 = 0.75; sample var = (0.0625 + 0 + 0.0625) / 2 -> std 0.25.
+  assert vdp["poke_cube"]["mean"] == pytest.approx(0.75) and vdp["poke_cube"]["std"] == pytest.approx(0.25)
+  # hook: seeds 0, 1 only (seed 2 failed): mean 0.3, std sqrt((0.01 + 0.01) / 1).
+  assert vdp["hook_cube"]["mean"] == pytest.approx(0.3) and vdp["hook_cube"]["std"] == pytest.approx(
+    0.02**0.5
+  )
+  assert vdp["hook_cube"]["failed"] == [2] and vdp["hook_cube"]["seeds"] == [0, 1]
+  # bc poke: mean 0.1, deviations (-0.1, -0.1, 0.2): var 0.06 / 2 = 0.03.
+  assert bc["poke_cube"]["mean"] == pytest.approx(0.1) and bc["poke_cube"]["std"] == pytest.approx(0.03**0.5)
+  assert bc["hook_cube"]["mean"] is None and bc["hook_cube"]["pending"] == [0, 1, 2]
+  assert summary["cells"]["no_aux"]["poke_cube"]["std"] is None  # one seed: no std
+  # Average = mean of the task means; none while a task has no mean.
+  assert summary["average"]["volumedp"] == pytest.approx(0.525)
+  assert summary["average"]["no_aux"] == pytest.approx(0.45)
+  assert summary["average"]["bc"] is None
+  # Bold: the best displayed value, ties included, unless every row shows the same.
+  assert compare._best([0.3, 0.30001, 0.1, None]) == 30.0 and compare._best([0.3, 0.3, None]) is None
+
+
+def test_markdown_table_text():
+  summary = compare.aggregate(RECORDS, [m.name for m in METHODS], TASKS)
+  text = compare.format_markdown(summary, METHODS, TASKS, [0, 1, 2], [20] * 10)
+  assert text == (
+    "Success rate (%) on the MJX tasks: mean ± std over seeds 0, 1, 2 (sample std, none with one seed), "
+    "20 evaluation episodes per run. Average: the mean of the task means. The best of each column is bold.\n"
+    "\n"
+    "| Method | Poke Cube | Hook Cube | Average |\n"
+    "|---|---:|---:|---:|\n"
+    "| BC | 10.0 ± 17.3 | – (3/3 pending) | – |\n"
+    "| VolumeDP | **75.0** ± 25.0 | 30.0 ± 14.1 (1/3 failed) | **52.5** |\n"
+    "| no_aux | 60.0 | 30.0† | 45.0 |\n"
+    "\n"
+    "Variants:\n"
+    "- `no_aux`: volumedp, model.tokens.aux_weight=0.0\n"
+    "\n"
+    "† some evaluation episodes had non-finite physics; they are left out of the rate (compare.json).\n"
+    "\n"
+    "Failed runs: volumedp/hook_cube/seed2 (reasons in compare.json).\n"
+  )
+
+
+def test_plot_is_written(tmp_path):
+  records = [*RECORDS, *(_rec("dit_block_policy", t, 0, status="failed") for t in TASKS)]
+  methods = [*METHODS, Method("dit_block_policy", {"model.method": "dit_block_policy"})]
+  summary = compare.aggregate(records, [m.name for m in methods], TASKS)
+  path = tmp_path / "plots" / "compare.png"
+  compare.write_plot(summary, methods, TASKS, str(path))
+  data = path.read_bytes()
+  assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+
+
+# ----------------------------------------------------------------------------- summary, local runs
+def _write(path, data):
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  with open(path, "w") as f:
+    json.dump(data, f)
+
+
+def test_summary_only_reads_a_run_tree(tmp_path, capsys):
+  runs = tmp_path / "runs"
+  for seed, rate in ((0, 0.5), (1, 0.25)):
+    report = runs / f"volumedp/poke_cube/seed{seed}/eval_final/poke_cube_volumedp.json"
+    _write(str(report), {"success_rate": rate, "episodes": 8, "errors": []})
+  _write(str(runs / "bc/poke_cube/seed0/compare_result.json"), {"status": "failed", "reason": "train: rc 1"})
+  os.makedirs(runs / "bc/poke_cube/seed1")  # started, never finished
+  assert compare.main([f"--workdir={tmp_path}", "--summary_only"]) == 0
+  table = (tmp_path / "compare.md").read_text()
+  assert table == capsys.readouterr().out.rstrip("\n") + "\n"
+  assert "| BC | – (1/2 failed, 1/2 pending) | – |\n" in table
+  assert "| VolumeDP | 37.5 ± 17.7 | 37.5 |\n" in table  # std of (0.5, 0.25) = 0.1768
+  assert "8 evaluation episodes" in table and "Failed runs: bc/poke_cube/seed0" in table
+  saved = json.loads((tmp_path / "compare.json").read_text())
+  assert [(r["method"], r["seed"], r["status"]) for r in saved["runs"]] == [
+    ("bc", 0, "failed"),
+    ("bc", 1, "pending"),
+    ("volumedp", 0, "done"),
+    ("volumedp", 1, "done"),
+  ]
+  assert saved["runs"][0]["reason"] == "train: rc 1"
+  assert (tmp_path / "compare.png").stat().st_size > 0
+  # Again, now with compare.json there (its order and definitions): the same table.
+  assert compare.main([f"--workdir={tmp_path}", "--summary_only"]) == 0
+  assert (tmp_path / "compare.md").read_text() == table
+
+
+class FakeRunner:
+  """Stands in for the three CLIs: makes the files each would leave; fails where told."""
+
+  def __init__(self, fail_train=(), no_checkpoint=(), no_report=(), sigterm_in=()):
+    self.calls: list[tuple[str, str]] = []
+    self.fail_train, self.no_checkpoint, self.no_report = set(fail_train), set(no_checkpoint), set(no_report)
+    self.sigterm_in = set(sigterm_in)  # runs whose training receives SIGTERM (saved, not finished)
+
+  def __call__(self, argv, log_path):
+    flag = {a.split("=", 1)[0]: a.split("=", 1)[1] for a in argv if a.startswith("--")}
+    module = argv[2]
+    if module == "vdp_jax.collect":
+      self.calls.append(("collect", flag["--task"]))
+      os.makedirs(flag["--dst"])
+      return 0
+    if module == "vdp_jax.train":
+      run = os.path.relpath(
+        flag["--workdir"], os.path.dirname(os.path.dirname(os.path.dirname(flag["--workdir"])))
+      )
+      self.calls.append(("train", run))
+      if run in self.fail_train:
+        return 1
+      if run in self.sigterm_in:
+        compare._forward_signal(signal.SIGTERM, None)  # what the handler does when SIGTERM arrives
+        return 0
+      if run not in self.no_checkpoint:
+        os.makedirs(os.path.join(flag["--workdir"], "checkpoints", flag["--config.total_steps"]))
+      return 0
+    directory = os.path.dirname(flag["--checkpoint"])
+    run = os.path.relpath(directory, os.path.dirname(os.path.dirname(os.path.dirname(directory))))
+    self.calls.append(("evaluate", run))
+    if run in self.no_report:
+      return 1
+    seed = int(directory[-1])
+    rate = {"volumedp": 0.5, "bc": 0.25}[run.split("/")[0]] + 0.25 * seed
+    _write(
+      os.path.join(flag["--out"], "poke_cube_volumedp.json"),
+      {"success_rate": rate, "episodes": 4, "errors": []},
+    )
+    return 0
+
+
+def test_local_runs_record_failures_and_resume(tmp_path):
+  plan = compare.build_plan(
+    compare.parse_methods("volumedp,bc"), ["poke_cube"], [0, 1], str(tmp_path), variant="tiny", steps=3
+  )
+  runner = FakeRunner(fail_train={"bc/poke_cube/seed1"}, no_checkpoint={"volumedp/poke_cube/seed1"})
+  records = compare.run_local(plan, runner, log=lambda _: None)
+  assert runner.calls == [
+    ("collect", "poke_cube"),
+    ("train", "volumedp/poke_cube/seed0"),
+    ("evaluate", "volumedp/poke_cube/seed0"),
+    ("train", "volumedp/poke_cube/seed1"),
+    ("train", "bc/poke_cube/seed0"),
+    ("evaluate", "bc/poke_cube/seed0"),
+    ("train", "bc/poke_cube/seed1"),
+  ]
+  status = {(r["method"], r["seed"]): (r["status"], r["reason"]) for r in records}
+  assert status[("volumedp", 0)] == ("done", "") and status[("bc", 0)] == ("done", "")
+  assert status[("bc", 1)][0] == "failed" and "exited with status 1" in status[("bc", 1)][1]
+  assert (
+    status[("volumedp", 1)][0] == "failed" and "without a checkpoint at step 3" in status[("volumedp", 1)][1]
+  )
+  table = (tmp_path / "compare.md").read_text()
+  assert (
+    "| VolumeDP | **50.0** (1/2 failed) | **50.0** |" in table
+    and "| BC | 25.0 (1/2 failed) | 25.0 |" in table
+  )
+  assert "Failed runs: volumedp/poke_cube/seed1, bc/poke_cube/seed1" in table
+  saved = json.loads((tmp_path / "compare.json").read_text())
+  assert {(r["method"], r["seed"], r["status"]) for r in saved["runs"]} >= {("bc", 1, "failed")}
+
+  # Re-run: the dataset and the finished runs are skipped, a finished training is only evaluated,
+  # the failures are retried; an evaluation without a report is recorded as failed.
+  os.remove(plan.points[0]["report"])
+  runner = FakeRunner(no_report={"bc/poke_cube/seed1"})
+  records = compare.run_local(plan, runner, log=lambda _: None)
+  assert runner.calls == [
+    ("evaluate", "volumedp/poke_cube/seed0"),
+    ("train", "volumedp/poke_cube/seed1"),
+    ("evaluate", "volumedp/poke_cube/seed1"),
+    ("train", "bc/poke_cube/seed1"),
+    ("evaluate", "bc/poke_cube/seed1"),
+  ]
+  assert [r["status"] for r in records] == ["done", "done", "done", "failed"]
+  assert "wrote no report" in records[3]["reason"]
+  table = (tmp_path / "compare.md").read_text()
+  assert "| VolumeDP | **62.5** ± 17.7 | **62.5** |" in table and "| BC | 25.0 (1/2 failed) | 25.0 |" in table
+
+  # Asking the same run directories for another budget is refused before anything runs.
+  other = compare.build_plan(
+    compare.parse_methods("volumedp"), ["poke_cube"], [0], str(tmp_path), variant="tiny", steps=4
+  )
+  with pytest.raises(ValueError, match="was run with"):
+    compare.run_local(other, FakeRunner(), log=lambda _: None)
+
+
+def test_sigterm_stops_the_loop_without_a_failure_and_the_next_call_resumes(tmp_path):
+  plan = compare.build_plan(compare.parse_methods("bc"), ["poke_cube"], [0, 1], str(tmp_path), steps=3)
+  try:
+    with pytest.raises(compare.Interrupted, match="signal 15"):
+      compare.run_local(plan, FakeRunner(sigterm_in={"bc/poke_cube/seed0"}), log=lambda _: None)
+  finally:
+    compare._ACTIVE["signal"] = None
+  assert not (tmp_path / "runs/bc/poke_cube/seed0/compare_result.json").exists()  # not "failed"
+  runner = FakeRunner()
+  records = compare.run_local(plan, runner, log=lambda _: None)
+  assert [c[0] for c in runner.calls] == ["train", "evaluate", "train", "evaluate"]
+  assert [r["status"] for r in records] == ["done", "done"]
+
+
+def test_sigterm_is_forwarded_to_the_running_child(tmp_path):
+  runner = compare.subprocess_runner()
+  child = "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(7)); time.sleep(60)"
+  previous = signal.signal(signal.SIGTERM, compare._forward_signal)
+  timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGTERM))
+  try:
+    t0 = time.time()
+    timer.start()
+    rc = runner([sys.executable, "-c", child], str(tmp_path / "child.log"))
+    elapsed = time.time() - t0
+    assert compare._ACTIVE["signal"] == signal.SIGTERM
+  finally:
+    timer.cancel()
+    signal.signal(signal.SIGTERM, previous)
+    compare._ACTIVE["signal"] = None
+  # The child got the signal (exit 7 from its handler, or -15 if it came before the handler was set).
+  assert rc in (7, -signal.SIGTERM) and elapsed < 30
+  assert (tmp_path / "child.log").read_text().startswith("$ ")
+
+
+def test_shards_split_the_runs_and_each_writes_the_whole_table(tmp_path):
+  plan = compare.build_plan(
+    compare.parse_methods("volumedp,bc"), ["poke_cube"], [0, 1], str(tmp_path), steps=3
+  )
+  assert compare.parse_shard("1/2") == (1, 2)
+  runner = FakeRunner()
+  records = compare.run_local(plan, runner, log=lambda _: None, shard=(1, 2))
+  assert runner.calls == [
+    ("collect", "poke_cube"),
+    ("train", "volumedp/poke_cube/seed1"),
+    ("evaluate", "volumedp/poke_cube/seed1"),
+    ("train", "bc/poke_cube/seed1"),
+    ("evaluate", "bc/poke_cube/seed1"),
+  ]
+  assert [(r["method"], r["seed"], r["status"]) for r in records] == [
+    ("volumedp", 0, "pending"),
+    ("volumedp", 1, "done"),
+    ("bc", 0, "pending"),
+    ("bc", 1, "done"),
+  ]
+  assert "| VolumeDP | **75.0** (1/2 pending) | **75.0** |" in (tmp_path / "compare.md").read_text()
+  runner = FakeRunner()
+  compare.run_local(plan, runner, log=lambda _: None, shard=(0, 2))
+  assert [c for c in runner.calls if c[0] == "collect"] == []  # the dataset is there
+  assert "| VolumeDP | **62.5** ± 17.7 | **62.5** |" in (tmp_path / "compare.md").read_text()

@@ -120,6 +120,19 @@ def bilinear_sample(features: jax.Array, uv: jax.Array) -> jax.Array:
   return _combine(corners, weights, features.dtype)
 
 
+def _check_batched(features, uv, name: str):
+  """features (B, H, W, C) and uv (B, ..., 2) as arrays; ValueError naming ``name`` otherwise."""
+  features = jnp.asarray(features)
+  uv = jnp.asarray(uv)
+  _check_features(features, 4, name, "(B, H, W, C)")
+  if uv.ndim < 2 or uv.shape[-1] != 2 or uv.shape[0] != features.shape[0]:
+    raise ValueError(
+      f"{name}: uv must have shape (B, ..., 2) with B = "
+      f"{features.shape[0]} (from features {features.shape}); got shape {uv.shape}"
+    )
+  return features, uv
+
+
 def bilinear_sample_batched(features: jax.Array, uv: jax.Array) -> jax.Array:
   """``bilinear_sample`` for a batch of maps, each with its own sample points.
 
@@ -131,14 +144,7 @@ def bilinear_sample_batched(features: jax.Array, uv: jax.Array) -> jax.Array:
   Returns:
     (B, ..., C) sampled features.
   """
-  features = jnp.asarray(features)
-  uv = jnp.asarray(uv)
-  _check_features(features, 4, "bilinear_sample_batched", "(B, H, W, C)")
-  if uv.ndim < 2 or uv.shape[-1] != 2 or uv.shape[0] != features.shape[0]:
-    raise ValueError(
-      f"bilinear_sample_batched: uv must have shape (B, ..., 2) with B = "
-      f"{features.shape[0]} (from features {features.shape}); got shape {uv.shape}"
-    )
+  features, uv = _check_batched(features, uv, "bilinear_sample_batched")
   batch, height, width, channels = features.shape
   flat, weights = _corner_indices_and_weights(uv, height, width)
   # Offsetting the indices by b * H * W into one (B * H * W, C) table keeps this a single
@@ -324,14 +330,7 @@ def bilinear_sample_batched_stacked(
   Returns:
     (B, ..., C) sampled features, in the features' dtype.
   """
-  features = jnp.asarray(features)
-  uv = jnp.asarray(uv)
-  _check_features(features, 4, "bilinear_sample_batched_stacked", "(B, H, W, C)")
-  if uv.ndim < 2 or uv.shape[-1] != 2 or uv.shape[0] != features.shape[0]:
-    raise ValueError(
-      f"bilinear_sample_batched_stacked: uv must have shape (B, ..., 2) with B = "
-      f"{features.shape[0]} (from features {features.shape}); got shape {uv.shape}"
-    )
+  features, uv = _check_batched(features, uv, "bilinear_sample_batched_stacked")
   batch, height, width, _ = features.shape
   if batch * (height + 1) * (width + 1) >= 2**31:
     raise ValueError(

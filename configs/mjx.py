@@ -60,15 +60,17 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.model.decoder.depth = 4
     c.model.diffusion.num_train_steps = 100
     c.batch_size = 16
-    c.total_steps = 2000
-    c.optim.lr = 3e-4
-    c.optim.warmup_steps = 100
+    # Measured on poke_cube with 200 demos (2-core CPU, 3.2 steps/s): lr 3e-4 for 2000 steps gave
+    # 2/32 successes against random's 0/32; lr 1e-3 for 3000 steps gave 5/32 and 7/64.
+    c.total_steps = 3000
+    c.optim.lr = 1e-3
+    c.optim.warmup_steps = 200
     c.data.num_workers = 2
     c.data.augment = "shift"
     c.data.shift_pad = 4
     c.log_every = 50
     c.checkpoint.every = 500
-    c.eval.every = 1000
+    c.eval.every = 1500
     c.eval.episodes = 16
     c.eval.videos = 4
   if "runlocal" in flags:

@@ -18,8 +18,8 @@ cd "$(dirname "$0")/.."
 OUT="${OUT:-runs/quickstart}"
 TASK="${TASK:-poke_cube}"
 EPISODES="${EPISODES:-200}"
-STEPS="${STEPS:-2000}"
-EVAL_EPISODES="${EVAL_EPISODES:-32}"
+STEPS="${STEPS:-3000}"
+EVAL_EPISODES="${EVAL_EPISODES:-64}"
 export JAX_PLATFORMS="${JAX_PLATFORMS:-cpu}"
 start=$(date +%s)
 stamp() { echo "[quickstart +$(( $(date +%s) - start ))s] $*"; }

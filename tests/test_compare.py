@@ -196,7 +196,10 @@ def test_image_size_comes_from_the_config_and_datasets_are_shared():
     ("insert_peg", 64),
     ("insert_peg", 48),
   ]
-  assert len(plan.points) == 12 and {p["total_steps"] for p in plan.points} == {2000}
+  from configs import mjx
+
+  quickstart_steps = mjx.get_config("poke_cube,quickstart").total_steps  # the variant's own
+  assert len(plan.points) == 12 and {p["total_steps"] for p in plan.points} == {quickstart_steps}
   big = [p for p in plan.points if p["method"] == "big"]
   assert {p["data_dir"] for p in big} == {"/w/data/poke_cube_48px_100ep", "/w/data/insert_peg_48px_100ep"}
 

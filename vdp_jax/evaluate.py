@@ -25,7 +25,6 @@ import json
 import os
 import sys
 import time
-from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
@@ -44,17 +43,6 @@ def build_policy(spec: str, env: envs.TabletopEnv, config: rollout.EvalConfig, t
     raise ValueError(f"--policy: expected 'expert', 'random' or 'module:function', got {spec!r}")
   module, func = spec.split(":", 1)
   return getattr(importlib.import_module(module), func)(env, config)
-
-
-class _FixedSampler:
-  """A trained policy with the sampler and step count fixed (rollout calls sample_actions(p, obs, rng))."""
-
-  def __init__(self, policy, num_steps: int, sampler: str):
-    self.policy, self.num_steps, self.sampler = policy, num_steps, sampler
-    self.obs_keys = tuple(getattr(policy, "obs_keys", ()))  # the evaluator feeds depth if it is read
-
-  def sample_actions(self, params, obs, rng):
-    return self.policy.sample_actions(params, obs, rng, num_steps=self.num_steps, sampler=self.sampler)
 
 
 def instruction_embedding(config, env: envs.TabletopEnv) -> np.ndarray:
@@ -101,7 +89,7 @@ def load_checkpoint_policy(directory: str, args: argparse.Namespace):
     num_frames=config.model.obs_horizon,
     seed=args.seed,
   )
-  sampler = _FixedSampler(
+  sampler = rollout.FixedSampler(
     policy, args.num_inference_steps or config.eval.num_inference_steps, args.sampler or config.eval.sampler
   )
   return env, sampler, params, instruction_embedding(config, env), eval_config
@@ -125,22 +113,6 @@ def run_policies(env, named_policies, config: rollout.EvalConfig, text, out_dir:
   if out_dir:
     artifacts.write_plot(reports, os.path.join(out_dir, "summary.png"))
   return reports
-
-
-def evaluate(
-  task: str,
-  policy_spec: str,
-  config: rollout.EvalConfig,
-  out_dir: str | None,
-  image_size: int = 128,
-  text_dim: int = 384,
-  env_fields: dict | None = None,
-) -> dict[str, Any]:
-  """One policy spec ('expert' | 'random' | 'module:function') on one task; returns its report."""
-  env = envs.make(task, image_hw=(image_size, image_size), **(env_fields or {}))
-  policy, params, text = build_policy(policy_spec, env, config, text_dim)
-  name = policy_spec.replace(":", "_").replace(".", "_")
-  return run_policies(env, [(name, policy, params)], config, text, out_dir)[0]
 
 
 def main(argv: list[str] | None = None) -> int:

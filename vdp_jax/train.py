@@ -255,15 +255,12 @@ class MJXEvaluator:
     self.policy = policy
     num_steps, sampler = int(c.num_inference_steps), c.sampler
 
-    class _Sampler:
-      obs_keys = tuple(getattr(policy, "obs_keys", ()))  # so the evaluator feeds depth if it is read
-
-      def sample_actions(self, params, obs, rng):
-        return policy.sample_actions(params, obs, rng, num_steps=num_steps, sampler=sampler)
-
     self._rollout = rollout
     self._run = rollout.make_evaluator(
-      self.env, _Sampler(), self.eval_config, text_dim=int(self.text.shape[-1])
+      self.env,
+      rollout.FixedSampler(policy, num_steps, sampler),
+      self.eval_config,
+      text_dim=int(self.text.shape[-1]),
     )
 
   def run(self, step: int, params) -> dict[str, float]:

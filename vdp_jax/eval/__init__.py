@@ -3,6 +3,7 @@
 from vdp_jax.eval.rollout import (
   EvalConfig,
   ExpertPolicy,
+  FixedSampler,
   PolicyOutputError,
   RandomPolicy,
   make_evaluator,
@@ -14,6 +15,7 @@ from vdp_jax.eval.rollout import (
 __all__ = [
   "EvalConfig",
   "ExpertPolicy",
+  "FixedSampler",
   "PolicyOutputError",
   "RandomPolicy",
   "make_evaluator",

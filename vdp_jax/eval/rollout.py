@@ -61,6 +61,19 @@ class EvalConfig:
       )
 
 
+class FixedSampler:
+  """A trained policy with its sampler and step count fixed, as the rollout calls it:
+  ``sample_actions(params, obs, rng)``. Forwards ``obs_keys`` so the evaluator also feeds depth
+  to a policy that reads it (the GT-depth ablation)."""
+
+  def __init__(self, policy, num_steps: int, sampler: str):
+    self.policy, self.num_steps, self.sampler = policy, num_steps, sampler
+    self.obs_keys = tuple(getattr(policy, "obs_keys", ()))
+
+  def sample_actions(self, params, obs, rng):
+    return self.policy.sample_actions(params, obs, rng, num_steps=self.num_steps, sampler=self.sampler)
+
+
 class PolicyOutputError(ValueError):
   """The policy returned actions of the wrong shape or non-finite values."""
 

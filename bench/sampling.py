@@ -19,6 +19,8 @@ gradients wrt every float input for a fixed random cotangent, as a training step
 
 Formulations, all with the batched signature (M, h, w, Ch), (M, ..., 2) -> (M, ..., Ch):
   current           sampling.bilinear_sample_batched: ONE gather of the 4 corner rows per sample
+  fused             (attention level only) sampling.deformable_sample_fused: sampling and the sum
+                    over views and points as one op with a custom VJP (volume.sampler="fused")
   stacked           sampling.bilinear_sample_batched_stacked: one 4 Ch-wide row of a corner-stacked
                     (M, h+1, w+1, 4 Ch) table per sample; custom VJP (float32 scatter-add of the
                     packed rows, corners gathered again for d/duv)
@@ -148,8 +150,16 @@ def map_coordinates_sample(features: jax.Array, uv: jax.Array) -> jax.Array:
   return jax.vmap(one_map)(features, uv)
 
 
+def fused_attention_marker(features, uv):
+  """Stands for ``volume.multiview_deformable_attention(sampler="fused")``: the fused op has no
+  sampler-level form (it returns the weighted sum, never the samples), so it is timed only at
+  the attention level and skipped at the sampler level."""
+  raise TypeError("the fused formulation exists only at the attention level")
+
+
 FORMULATIONS = {
   "current": sampling.bilinear_sample_batched,
+  "fused": fused_attention_marker,
   "stacked": sampling.bilinear_sample_batched_stacked,
   "stacked_autodiff": functools.partial(sampling.bilinear_sample_batched_stacked, custom_gradient=False),
   "four_gathers": four_gathers_sample,
@@ -157,13 +167,25 @@ FORMULATIONS = {
 }
 
 
+# volume.multiview_deformable_attention's `sampler` argument while the attention level is traced.
+_ATTENTION_SAMPLER = "gather"
+
+
 @contextlib.contextmanager
 def attention_sampler(level: str, sampler):
   """volume.py calls ``sampling.bilinear_sample_batched`` while it is traced; swapping the
   module attribute during tracing times the unchanged attention code with another sampler.
   The sampler level gets its sampler passed directly, so nothing is swapped there."""
+  global _ATTENTION_SAMPLER
   if level != "attention":
     yield
+    return
+  if sampler is fused_attention_marker:
+    _ATTENTION_SAMPLER = "fused"
+    try:
+      yield
+    finally:
+      _ATTENTION_SAMPLER = "gather"
     return
   original = sampling.bilinear_sample_batched
   sampling.bilinear_sample_batched = sampler
@@ -275,7 +297,9 @@ def level_forward(level: str):
     return None, (0, 1)  # features, uv
 
   def forward(value, reference_uv, valid, offsets, weights):
-    return volume_lib.multiview_deformable_attention(value, reference_uv, valid, offsets, weights)[0]
+    return volume_lib.multiview_deformable_attention(
+      value, reference_uv, valid, offsets, weights, sampler=_ATTENTION_SAMPLER
+    )[0]
 
   return forward, (0, 3, 4)  # value, offsets, attention weights
 
@@ -478,6 +502,8 @@ def run(args) -> dict:
       nbytes = model["fwd"] if mode == "fwd" else model["fwd"] + model["bwd"]
       min_bytes = model["fwd_min_hbm"] if mode == "fwd" else model["fwd_min_hbm"] + model["bwd_min_hbm"]
       for name in formulations:
+        if level == "sampler" and FORMULATIONS[name] is fused_attention_marker:
+          continue  # no sampler-level form
         row = {"level": level, "mode": mode, "formulation": name, "bytes": nbytes, "min_hbm_bytes": min_bytes}
         try:
           row.update(

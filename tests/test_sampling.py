@@ -16,6 +16,7 @@ from vdp_jax.ops.sampling import (
   bilinear_sample_batched,
   bilinear_sample_batched_stacked,
   corner_stacked_table,
+  deformable_sample_fused,
 )
 
 # Tests call jitted versions: one compilation per shape instead of one per primitive.
@@ -352,3 +353,49 @@ def test_stacked_bad_shapes_raise():
     ValueError, match=r"uv must have shape \(B, \.\.\., 2\) with B = 2.*got shape \(3, 6, 2\)"
   ):
     bilinear_sample_batched_stacked(jnp.zeros((2, 4, 5, 2)), jnp.zeros((3, 6, 2)))
+
+
+# --------------------------------------------------------------------------- fused deformable sampling
+
+
+def _fused_inputs(rng, b=2, v=2, heads=2, h=3, w=4, ch=3, n=5, p=2):
+  maps = rng.normal(size=(b, v, heads, h, w, ch))
+  ref = rng.uniform(0.7, [w - 0.7, h - 0.7], size=(b, v, n, 2))
+  offsets = rng.uniform(-0.45, 0.45, size=(b, n, heads, p, 2))  # stays within a cell of ref +- 0.5
+  attention = rng.uniform(0.1, 1.0, size=(b, n, heads, p))
+  view = rng.uniform(0.0, 1.0, size=(b, v, n))
+  return maps, ref, offsets, attention, view
+
+
+def test_fused_matches_float64_loop_reference(x64):
+  del x64
+  rng = np.random.default_rng(11)
+  maps, ref, offsets, attention, view = _fused_inputs(rng)
+  offsets[0, 0, 0, 0] = [30.0, -9.0]  # one point far outside: contributes zero
+  got = np.asarray(jax.jit(deformable_sample_fused)(maps, ref, offsets, attention, view))
+  b, v, heads = maps.shape[:3]
+  n, p = offsets.shape[1], offsets.shape[3]
+  want = np.zeros((b, n, heads, maps.shape[-1]))
+  for bi, ni, hi, vi, pi in np.ndindex(b, n, heads, v, p):
+    sample = reference_bilinear(maps[bi, vi, hi], ref[bi, vi, ni] + offsets[bi, ni, hi, pi])
+    want[bi, ni, hi] += view[bi, vi, ni] * attention[bi, ni, hi, pi] * sample
+  assert got.dtype == np.float64
+  np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_fused_gradients_check_grads_float64(x64):
+  # Points kept off the pixel-centre grid lines (bilinear's kinks), so finite differences hold.
+  del x64
+  rng = np.random.default_rng(12)
+  args = tuple(jnp.asarray(a) for a in _fused_inputs(rng))
+  check_grads(deformable_sample_fused, args, order=1, modes=["rev"], eps=1e-6)
+
+
+def test_fused_bad_shapes_raise():
+  maps, ref, offsets, attention, view = _fused_inputs(np.random.default_rng(13))
+  with pytest.raises(ValueError, match=r"features must have shape \(B, V, heads, H, W, Ch\)"):
+    deformable_sample_fused(maps[0], ref, offsets, attention, view)
+  with pytest.raises(ValueError, match=r"view_weights must have shape \(2, 2, 5\).*got \(2, 5\)"):
+    deformable_sample_fused(maps, ref, offsets, attention, view[:, 0])
+  with pytest.raises(ValueError, match=r"attention_weights must have shape \(2, 5, 2, 2\)"):
+    deformable_sample_fused(maps, ref, offsets, attention[..., :1], view)

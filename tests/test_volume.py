@@ -209,7 +209,9 @@ def as_jax(value, ref, valid, offsets, weights):
   return f32(value), f32(ref), jnp.asarray(valid), f32(offsets), f32(weights)
 
 
-@pytest.mark.parametrize("batch_chunk,sampler", [(None, "gather"), (2, "gather"), (2, "stacked")])
+@pytest.mark.parametrize(
+  "batch_chunk,sampler", [(None, "gather"), (2, "gather"), (2, "stacked"), (None, "fused"), (2, "fused")]
+)
 def test_attention_matches_numpy_bruteforce(batch_chunk, sampler):
   """The pure function with random offsets/weights, several heads and points, partial
   visibility; a query seen by no view gets exactly zero. batch_chunk=2 on a batch of 3
@@ -250,16 +252,20 @@ def test_batch_chunked_attention_gradient_matches_unchunked():
     assert np.abs(np.asarray(g)).max() > 0
     np.testing.assert_allclose(np.asarray(g_chunked), np.asarray(g), rtol=1e-5, atol=1e-5)
 
-  # The corner-stacked sampler's hand-written backward gives the same gradients.
-  def stacked_grads(value, offsets, weights):
+  # The corner-stacked sampler's and the fused op's hand-written backward passes give the same
+  # gradients (the fused one also chunked).
+  def sampler_grads(sampler, chunk=None):
     def f(value, offsets, weights):
-      out, _ = volume.multiview_deformable_attention(value, ref, valid, offsets, weights, sampler="stacked")
+      out, _ = volume.multiview_deformable_attention(
+        value, ref, valid, offsets, weights, sampler=sampler, batch_chunk=chunk
+      )
       return jnp.sum(out * cotangent)
 
     return jax.jit(jax.grad(f, argnums=(0, 1, 2)))(value, offsets, weights)
 
-  for g, g_stacked in zip(loss(None)(value, offsets, weights), stacked_grads(value, offsets, weights)):
-    np.testing.assert_allclose(np.asarray(g_stacked), np.asarray(g), rtol=1e-5, atol=1e-5)
+  for sampler, chunk in (("stacked", None), ("fused", None), ("fused", 2)):
+    for g, g_other in zip(loss(None)(value, offsets, weights), sampler_grads(sampler, chunk)):
+      np.testing.assert_allclose(np.asarray(g_other), np.asarray(g), rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match="batch_chunk must be a positive integer"):
     volume.multiview_deformable_attention(value, ref, valid, offsets, weights, batch_chunk=0)
   with pytest.raises(ValueError, match="sampler: expected one of"):

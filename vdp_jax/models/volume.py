@@ -131,7 +131,7 @@ def ring_offset_init(num_heads: int, num_points: int):
 
 
 # Sampler formulations of the deformable attention (config volume.sampler).
-SAMPLERS = ("gather", "stacked")
+SAMPLERS = ("gather", "stacked", "fused")
 
 
 def multiview_deformable_attention(
@@ -167,8 +167,10 @@ def multiview_deformable_attention(
     attention_weights: (B, N, heads, points) weights (normally softmax over points).
     batch_chunk: samples per chunk, or None to process the whole batch at once.
     sampler: "gather" (``sampling.bilinear_sample_batched``: one gather of the 4 corner
-      rows) or "stacked" (``sampling.bilinear_sample_batched_stacked``: one 4 Ch-wide row of
-      a corner-stacked table, float32 scatter-add in a hand-written backward). Same values.
+      rows), "stacked" (``sampling.bilinear_sample_batched_stacked``: one 4 Ch-wide row of
+      a corner-stacked table, float32 scatter-add in a hand-written backward) or "fused"
+      (``sampling.deformable_sample_fused``: sampling and the sum over views and points as
+      one op with a hand-written backward; no sample-sized tensor is returned). Same values.
 
   Returns:
     out: (B, N, heads, Ch) view-averaged attention output (zero where no view is valid),
@@ -226,6 +228,14 @@ def _deformable_attention_core(value, reference_uv, valid, offsets, attention_we
   b, v, fh, fw, heads, head_dim = value.shape
   n = reference_uv.shape[2]
   points = offsets.shape[3]
+  valid_f = valid.astype(jnp.float32)
+  count = jnp.sum(valid_f, axis=1)  # (B, N)
+  if sampler == "fused":
+    # Maps (B, V, heads, h, w, Ch) and one op for sampling + the sum over views and points.
+    maps = jnp.transpose(value, (0, 1, 4, 2, 3, 5))
+    view_weight = valid_f / jnp.maximum(count, 1.0)[:, None, :]  # (B, V, N)
+    out = sampling.deformable_sample_fused(maps, reference_uv, offsets, attention_weights, view_weight)
+    return out, count > 0
   # One map per (batch, view, head): a free reshape after moving heads before (h, w).
   # The value maps are tiny next to the samples, so the transpose and the float32 cast
   # cost nothing; sampling float32 maps keeps the backward scatter-add in float32, which
@@ -242,8 +252,6 @@ def _deformable_attention_core(value, reference_uv, valid, offsets, attention_we
   samples = sample_fn(maps, locations)  # (B*V*heads, N, P, Ch)
   samples = samples.reshape(b, v, heads, n, points, head_dim)
 
-  valid_f = valid.astype(jnp.float32)
-  count = jnp.sum(valid_f, axis=1)  # (B, N)
   # Fold the view mask and the 1/count average into the point weights, so the whole
   # reduction over (views, points) is one multiply-sum over the samples.
   view_weight = valid_f / jnp.maximum(count, 1.0)[:, None, :]  # (B, V, N)

@@ -341,3 +341,158 @@ def bilinear_sample_batched_stacked(
   if custom_gradient:
     return _stacked_sample_custom_vjp(features, uv)
   return _stacked_forward(features, uv)
+
+
+# --------------------------------------------------------------------------- fused deformable sampling
+#
+# The deformable attention (volume.py, Eq. 3) needs only the weighted SUM of its samples per
+# query and head, never the samples themselves. Autodiff of "sample, then weight and reduce"
+# keeps sample-sized intermediates (corner indices, weights, masks, samples and their
+# cotangents: (B * V * heads, N, P, 4) arrays of 2.1 GB each at paper size, ~70 GB of traffic per
+# training step in the H100 HLO). The function below states the whole reduction as one op
+# with a hand-written VJP, laid out so that the reduced axes (views, points, corners) sit
+# next to each other: XLA can then fuse index math, gather and reduction into one pass whose
+# only large traffic is the (B, N, heads, ...) inputs and outputs, and the backward pass is
+# one scatter-add (updates computed inside its fusion) plus one gather-reduce.
+
+
+def _deformable_geometry(reference_uv, offsets, height, width):
+  """Sample points in (B, N, heads, V, P, 2) layout and their stacked cells, weights, slopes."""
+  ref = jnp.transpose(reference_uv, (0, 2, 1, 3))[:, :, None, :, None, :]  # (B, N, 1, V, 1, 2)
+  uv = ref + offsets[:, :, :, None, :, :]  # (B, N, heads, V, P, 2)
+  return _cells_and_weights(uv, height, width)
+
+
+def _map_rows(maps: jax.Array, cell: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Flat row index into the stacked table of all B * V * heads maps, and the table."""
+  b, v, heads, height, width, channels = maps.shape
+  table = corner_stacked_table(maps.reshape(b * v * heads, height, width, channels))
+  cells = (height + 1) * (width + 1)
+  # map (b, v, h) is table block (b * V + v) * heads + h; cell is (B, N, heads, V, P).
+  block = (
+    jnp.arange(b, dtype=jnp.int32)[:, None, None] * v + jnp.arange(v, dtype=jnp.int32)[None, None, :]
+  ) * heads
+  block = block + jnp.arange(heads, dtype=jnp.int32)[None, :, None]  # (B, heads, V)
+  index = cell + (block * cells)[:, None, :, :, None]
+  return index, table.reshape(b * v * heads * cells, 4 * channels)
+
+
+def _sample_weights(attention_weights, view_weights):
+  """(B, N, heads, P) x (B, V, N) -> (B, N, heads, V, P) per-sample weight."""
+  vw = jnp.transpose(view_weights, (0, 2, 1))[:, :, None, :, None]  # (B, N, 1, V, 1)
+  return attention_weights[:, :, :, None, :] * vw
+
+
+def _fused_forward(maps, reference_uv, offsets, attention_weights, view_weights):
+  height, width, channels = maps.shape[3:]
+  cell, weights, _ = _deformable_geometry(reference_uv, offsets, height, width)
+  index, table = _map_rows(maps, cell)
+  rows = table.at[index].get(mode="promise_in_bounds")  # (B, N, heads, V, P, 4C)
+  rows = rows.reshape(rows.shape[:-1] + (4, channels))
+  coeff = _sample_weights(attention_weights, view_weights)[..., None] * weights  # (B, N, heads, V, P, 4)
+  return jnp.sum(rows * coeff[..., None], axis=(3, 4, 5))  # (B, N, heads, Ch)
+
+
+@jax.custom_vjp
+def _fused_custom_vjp(maps, reference_uv, offsets, attention_weights, view_weights):
+  return _fused_forward(maps, reference_uv, offsets, attention_weights, view_weights)
+
+
+def _fused_fwd(maps, reference_uv, offsets, attention_weights, view_weights):
+  out = _fused_forward(maps, reference_uv, offsets, attention_weights, view_weights)
+  return out, (maps, reference_uv, offsets, attention_weights, view_weights)
+
+
+def _fused_bwd(residuals, grad_out):
+  maps, reference_uv, offsets, attention_weights, view_weights = residuals
+  b, v, heads, height, width, channels = maps.shape
+  cell, weights, (slope_u, slope_v) = _deformable_geometry(reference_uv, offsets, height, width)
+  index, table = _map_rows(maps, cell)
+  sample_w = _sample_weights(attention_weights, view_weights)  # (B, N, heads, V, P)
+  g = grad_out[:, :, :, None, None, None, :]  # (B, N, heads, 1, 1, 1, Ch)
+
+  # Maps: one float32 scatter-add of the 4C-wide rows coeff_k * g, in (B, N, heads, V, P)
+  # order, so consecutive updates go to different maps (views, heads), not to one pixel.
+  coeff = sample_w[..., None] * weights  # (B, N, heads, V, P, 4)
+  updates = (coeff[..., None] * g).reshape(index.shape + (4 * channels,))
+  grad_table = jnp.zeros_like(table).at[index].add(updates, mode="promise_in_bounds")
+  grad_maps = _unstack_corner_gradient(
+    grad_table.reshape(b * v * heads, height + 1, width + 1, 4 * channels), channels
+  ).reshape(maps.shape)
+
+  # Everything else needs <g, corner_k> per sample: the corners are gathered again.
+  rows = table.at[index].get(mode="promise_in_bounds").reshape(index.shape + (4, channels))
+  dots = jnp.sum(rows * g, axis=-1)  # (B, N, heads, V, P, 4)
+  sample_dot = jnp.sum(dots * weights, axis=-1)  # <g, sample>, (B, N, heads, V, P)
+  grad_attention = jnp.sum(sample_dot * jnp.transpose(view_weights, (0, 2, 1))[:, :, None, :, None], axis=3)
+  grad_view = jnp.transpose(jnp.sum(sample_dot * attention_weights[:, :, :, None, :], axis=(2, 4)), (0, 2, 1))
+  grad_uv = sample_w[..., None] * jnp.stack(
+    [jnp.sum(dots * slope_u, -1), jnp.sum(dots * slope_v, -1)], axis=-1
+  )  # (B, N, heads, V, P, 2)
+  grad_offsets = jnp.sum(grad_uv, axis=3)  # (B, N, heads, P, 2)
+  grad_reference = jnp.transpose(jnp.sum(grad_uv, axis=(2, 4)), (0, 2, 1, 3))  # (B, V, N, 2)
+  return grad_maps, grad_reference, grad_offsets, grad_attention, grad_view
+
+
+_fused_custom_vjp.defvjp(_fused_fwd, _fused_bwd)
+
+
+def deformable_sample_fused(
+  maps: jax.Array,
+  reference_uv: jax.Array,
+  offsets: jax.Array,
+  attention_weights: jax.Array,
+  view_weights: jax.Array,
+) -> jax.Array:
+  """The weighted sum over views and points of bilinear samples (Eq. 3), as ONE op.
+
+    out[b, n, h] = sum_{v, p} view_weights[b, v, n] * attention_weights[b, n, h, p]
+                     * bilinear(maps[b, v, h], reference_uv[b, v, n] + offsets[b, n, h, p])
+
+  with ``bilinear`` = ``bilinear_sample`` (pixel-centre convention, zeros outside). The
+  samples are never returned, so they need not exist: corners come from the corner-stacked
+  table (``corner_stacked_table``, one 4 Ch-wide row per sample) and are reduced at once.
+  Custom VJP (recomputes the geometry and re-gathers the corners; the residuals are the
+  inputs): float32 scatter-add for the maps, gather-reduce for every other input. All math
+  is float32 (at least; float64 under x64 with float64 inputs).
+
+  Args:
+    maps: (B, V, heads, H, W, Ch) value maps, one per batch element, view and head.
+    reference_uv: (B, V, N, 2) reference points in map pixels.
+    offsets: (B, N, heads, P, 2) sampling offsets in map pixels (shared by the views).
+    attention_weights: (B, N, heads, P) weights of the points.
+    view_weights: (B, V, N) weights of the views (e.g. valid / count).
+
+  Returns:
+    (B, N, heads, Ch) float32 (or wider).
+  """
+  maps, reference_uv, offsets = jnp.asarray(maps), jnp.asarray(reference_uv), jnp.asarray(offsets)
+  attention_weights, view_weights = jnp.asarray(attention_weights), jnp.asarray(view_weights)
+  _check_features(maps, 6, "deformable_sample_fused", "(B, V, heads, H, W, Ch)")
+  b, v, heads, height, width, channels = maps.shape
+  n = reference_uv.shape[2] if reference_uv.ndim == 4 else -1
+  expected = {
+    "reference_uv": (reference_uv, (b, v, n, 2)),
+    "offsets": (offsets, (b, n, heads, offsets.shape[3] if offsets.ndim == 5 else -1, 2)),
+    "attention_weights": (attention_weights, (b, n, heads, offsets.shape[3] if offsets.ndim == 5 else -1)),
+    "view_weights": (view_weights, (b, v, n)),
+  }
+  for name, (array, shape) in expected.items():
+    if tuple(array.shape) != shape:
+      raise ValueError(
+        f"deformable_sample_fused: {name} must have shape {shape} (from maps {tuple(maps.shape)}, "
+        f"reference_uv {tuple(reference_uv.shape)}, offsets {tuple(offsets.shape)}); got {tuple(array.shape)}"
+      )
+  if b * v * heads * (height + 1) * (width + 1) >= 2**31:
+    raise ValueError(
+      f"deformable_sample_fused: B * V * heads * (H + 1) * (W + 1) must be < 2**31 for int32 "
+      f"indices; got maps shape {maps.shape}"
+    )
+  dtype = jnp.promote_types(maps.dtype, jnp.float32)
+  return _fused_custom_vjp(
+    maps.astype(dtype),
+    reference_uv.astype(dtype),
+    offsets.astype(dtype),
+    attention_weights.astype(dtype),
+    view_weights.astype(dtype),
+  )

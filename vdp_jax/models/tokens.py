@@ -165,19 +165,21 @@ class SpatialTokenLearner(nn.Module):
     logits = conv(self.num_tokens, f"conv_{self.num_conv_layers - 1}")(x)  # (B, *S, N)
 
     # Softmax over voxels in float32: at 64,000 voxels a weight is ~1.6e-5 on average,
-    # below bf16's resolution near the typical max.
-    logits = logits.reshape(b, num_voxels, self.num_tokens).astype(jnp.float32)
-    weights = jax.nn.softmax(logits, axis=1)  # (B, V, N)
+    # below bf16's resolution near the typical max. Token-major (B, N, V): on GPUs XLA runs
+    # the 3D convolution in cuDNN's channel-major layout, so this view of its output is free,
+    # the softmax reduces over the contiguous axis, and the returned weights need no
+    # transpose (a voxel-major (B, V, N) softmax cost ~15 GB of transposes per H100 step).
+    logits = jnp.transpose(logits.reshape(b, num_voxels, self.num_tokens), (0, 2, 1))
+    weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)  # (B, N, V)
     pooled = jnp.einsum(
-      "bvn,bvc->bnc",
+      "bnv,bvc->bnc",
       weights,
       f3d.reshape(b, num_voxels, channels).astype(jnp.float32),
       precision=jax.lax.Precision.HIGHEST,
     )
     self.sow("intermediates", "pooled_tokens", pooled)
     tokens = project_tokens(pooled, self.out_dim, self.dtype, self.param_dtype)
-    weights = jnp.transpose(weights, (0, 2, 1)).reshape((b, self.num_tokens) + spatial)
-    return tokens, weights
+    return tokens, weights.reshape((b, self.num_tokens) + spatial)
 
 
 # ------------------------------------------------------- token-selection ablations

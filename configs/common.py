@@ -43,8 +43,10 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
   # ~10 GiB less for ~4% more time; not yet a bench/ figure).
   c.volume.attention_batch_chunk = ml_collections.FieldReference(None, field_type=int)
   # Bilinear-sampling formulation of the deformable attention (vdp_jax/models/volume.py SAMPLERS):
-  # "gather" (one gather of the 4 corner rows) or "stacked" (one row of a corner-stacked table,
-  # float32 scatter-add in a custom VJP); same values, the speed is a bench/ question.
+  # "gather" (one gather of the 4 corner rows), "stacked" (one row of a corner-stacked table,
+  # float32 scatter-add in a custom VJP) or "fused" (sampling and the sum over views and points
+  # as one op with a custom VJP: no sample-sized tensors); same values, the speed is a bench/
+  # question (BENCHMARKS.md).
   c.volume.sampler = "gather"
 
   c.tokens = ml_collections.ConfigDict()

@@ -157,3 +157,29 @@ def test_paper_config_builds_abstractly():
   n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
   assert n_params > 1_000_000
   assert c.volume.grid_shape == (40, 40, 40) and c.tokens.num_tokens == 200 and c.decoder.width == 512
+
+
+def test_bfloat16_compute_tracks_float32_loss_and_gradients(tiny):
+  """bf16 compute (the fast training setting, float32 weights) gives the float32 loss and
+  gradients up to bf16 rounding."""
+  policy32, params = tiny
+  batch = policy32.fake_batch(batch_size=2)
+
+  def loss_and_grads(dtype):
+    c = model_config("tiny")
+    c.dtype = dtype
+    policy = VolumeDPPolicy(c)
+    grad_fn = jax.jit(jax.value_and_grad(lambda p: policy.compute_loss(p, batch, jax.random.key(1))[0]))
+    return grad_fn(params)
+
+  loss32, grads32 = loss_and_grads("float32")
+  loss16, grads16 = loss_and_grads("bfloat16")
+  assert np.isfinite(float(loss16))
+  np.testing.assert_allclose(float(loss16), float(loss32), rtol=0.01)  # measured ratio 0.9997
+  flat32 = np.concatenate([np.ravel(g) for g in jax.tree.leaves(grads32)])
+  flat16 = np.concatenate([np.ravel(g) for g in jax.tree.leaves(grads16)])
+  assert flat16.dtype == np.float32 and np.all(np.isfinite(flat16))
+  # Direction and size of the whole gradient agree (single entries may differ by more).
+  cosine = flat16 @ flat32 / (np.linalg.norm(flat16) * np.linalg.norm(flat32))
+  assert cosine > 0.995, cosine  # measured 0.9996
+  np.testing.assert_allclose(np.linalg.norm(flat16), np.linalg.norm(flat32), rtol=0.02)  # measured 0.996

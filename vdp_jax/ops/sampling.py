@@ -348,8 +348,8 @@ def bilinear_sample_batched_stacked(
 # The deformable attention (volume.py, Eq. 3) needs only the weighted SUM of its samples per
 # query and head, never the samples themselves. Autodiff of "sample, then weight and reduce"
 # keeps sample-sized intermediates (corner indices, weights, masks, samples and their
-# cotangents: (B * V * heads, N, P, 4) arrays of 2.1 GB each at paper size, ~70 GB of traffic per
-# training step in the H100 HLO). The function below states the whole reduction as one op
+# cotangents: (B * V * heads, N, P, 4) arrays of 2.1 GB each at paper size, ~65 GB of traffic per
+# training step in the H100 HLO; bench/hlo_traffic.py). The function below states the whole reduction as one op
 # with a hand-written VJP, laid out so that the reduced axes (views, points, corners) sit
 # next to each other: XLA can then fuse index math, gather and reduction into one pass whose
 # only large traffic is the (B, N, heads, ...) inputs and outputs, and the backward pass is
@@ -411,8 +411,9 @@ def _fused_bwd(residuals, grad_out):
   sample_w = _sample_weights(attention_weights, view_weights)  # (B, N, heads, V, P)
   g = grad_out[:, :, :, None, None, None, :]  # (B, N, heads, 1, 1, 1, Ch)
 
-  # Maps: one float32 scatter-add of the 4C-wide rows coeff_k * g, in (B, N, heads, V, P)
-  # order, so consecutive updates go to different maps (views, heads), not to one pixel.
+  # Maps: one float32 scatter-add of the 4C-wide rows coeff_k * g in (B, N, heads, V, P)
+  # order: consecutive updates are one query's points and views (different cells and maps),
+  # not neighbouring queries, which share cells and would contend for the same atomics.
   coeff = sample_w[..., None] * weights  # (B, N, heads, V, P, 4)
   updates = (coeff[..., None] * g).reshape(index.shape + (4 * channels,))
   grad_table = jnp.zeros_like(table).at[index].add(updates, mode="promise_in_bounds")

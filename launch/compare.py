@@ -30,7 +30,7 @@ unfinished training from its last checkpoint, and retries failures):
                                            one per task and image size, shared by all runs
     runs/<method>/<task>/seed<k>/          the training workdir (checkpoints/, metrics.jsonl,
                                            train.log), plus
-        eval_final/<task>_volumedp.json    the final checkpoint's evaluation report
+        eval_final/<task>_<method>.json    the final checkpoint's evaluation report
                                            (python -m vdp_jax.evaluate; reset seed 1000 + k, the
                                            same for every method)
         compare_point.json                 what was asked of this run (checked on re-runs)
@@ -300,9 +300,9 @@ def run_dir(workdir: str, method: str, task: str, seed: int) -> str:
   return os.path.join(workdir, "runs", method, task, f"seed{seed}")
 
 
-def report_path(directory: str, task: str) -> str:
-  # vdp_jax.evaluate --checkpoint names the policy "volumedp" whatever the method.
-  return os.path.join(directory, "eval_final", f"{task}_volumedp.json")
+def report_path(directory: str, task: str, name: str) -> str:
+  # vdp_jax.evaluate --name=<row name> names the report <task>_<name>.json.
+  return os.path.join(directory, "eval_final", f"{task}_{name}.json")
 
 
 @dataclass
@@ -390,7 +390,7 @@ def build_plan(
             "config": config_arg(task, variant),
             "overrides": full,
             "total_steps": total,
-            "report": report_path(directory, task),
+            "report": report_path(directory, task, method.name),
             "train_argv": [
               python,
               "-m",
@@ -407,7 +407,8 @@ def build_plan(
               f"--step={total}",
               f"--episodes={eval_episodes}",
               f"--seed={EVAL_SEED_OFFSET + seed}",
-              f"--out={os.path.dirname(report_path(directory, task))}",
+              f"--name={method.name}",
+              f"--out={os.path.dirname(report_path(directory, task, method.name))}",
             ],
           }
         )
@@ -453,7 +454,7 @@ def read_run(directory: str, method: str, task: str, seed: int) -> dict[str, Any
     "reason": "",
     **{k: result[k] for k in ("train_seconds", "eval_seconds") if k in result},
   }
-  path = report_path(directory, task)
+  path = report_path(directory, task, method)
   if os.path.exists(path):
     report = _read_json(path)
     if report is None:

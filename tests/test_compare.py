@@ -162,9 +162,10 @@ def test_commands_of_one_point_exactly():
     "--step=50",
     "--episodes=16",
     "--seed=1001",
+    "--name=no_aux",
     "--out=/w/runs/no_aux/hook_cube/seed1/eval_final",
   ]
-  assert point["report"] == "/w/runs/no_aux/hook_cube/seed1/eval_final/hook_cube_volumedp.json"
+  assert point["report"] == "/w/runs/no_aux/hook_cube/seed1/eval_final/hook_cube_no_aux.json"
 
 
 def test_train_flags_give_the_intended_config(monkeypatch):
@@ -383,7 +384,7 @@ class FakeRunner:
     seed = int(directory[-1])
     rate = {"volumedp": 0.5, "bc": 0.25}[run.split("/")[0]] + 0.25 * seed
     _write(
-      os.path.join(flag["--out"], "poke_cube_volumedp.json"),
+      os.path.join(flag["--out"], f"poke_cube_{flag['--name']}.json"),
       {"success_rate": rate, "episodes": 4, "errors": []},
     )
     return 0

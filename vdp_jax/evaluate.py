@@ -60,7 +60,8 @@ def instruction_embedding(config, env: envs.TabletopEnv) -> np.ndarray:
 
 
 def load_checkpoint_policy(directory: str, args: argparse.Namespace):
-  """(env, policy with fixed sampler, params, text embedding, EvalConfig) from a checkpoint dir."""
+  """(env, policy with fixed sampler, params, text embedding, EvalConfig, method name) from a
+  checkpoint dir; the method name is the saved config.model.method."""
   from vdp_jax import checkpoint  # pylint: disable=import-outside-toplevel
 
   if not os.path.isdir(directory):
@@ -92,7 +93,7 @@ def load_checkpoint_policy(directory: str, args: argparse.Namespace):
   sampler = rollout.FixedSampler(
     policy, args.num_inference_steps or config.eval.num_inference_steps, args.sampler or config.eval.sampler
   )
-  return env, sampler, params, instruction_embedding(config, env), eval_config
+  return env, sampler, params, instruction_embedding(config, env), eval_config, str(config.model.method)
 
 
 def run_policies(env, named_policies, config: rollout.EvalConfig, text, out_dir: str | None):
@@ -135,6 +136,11 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("--sampler", default=None, choices=("ddpm", "ddim"), help="default: config.eval's")
   parser.add_argument("--episode_length", type=int, default=None, help="control steps (default: the task's)")
   parser.add_argument("--seed", type=int, default=0)
+  parser.add_argument(
+    "--name",
+    default=None,
+    help="the checkpoint policy's name in reports and file names (default: its config.model.method)",
+  )
   parser.add_argument("--out", default=None, help="directory for reports, GIFs and the plot")
   parser.add_argument(
     "--require_better_than", default=None, help="exit 1 unless the policy beats this baseline's success rate"
@@ -148,8 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     baselines.append(args.require_better_than)
 
   if args.checkpoint:
-    env, policy, params, text, config = load_checkpoint_policy(args.checkpoint, args)
-    named = [("volumedp", policy, params)]
+    env, policy, params, text, config, method = load_checkpoint_policy(args.checkpoint, args)
+    named = [(args.name or method, policy, params)]
   else:
     config = rollout.EvalConfig(
       num_episodes=args.episodes,

@@ -230,10 +230,11 @@ def _deformable_attention_core(value, reference_uv, valid, offsets, attention_we
   points = offsets.shape[3]
   valid_f = valid.astype(jnp.float32)
   count = jnp.sum(valid_f, axis=1)  # (B, N)
+  # The view mask and the 1/count average as one weight per (view, query).
+  view_weight = valid_f / jnp.maximum(count, 1.0)[:, None, :]  # (B, V, N)
   if sampler == "fused":
     # Maps (B, V, heads, h, w, Ch) and one op for sampling + the sum over views and points.
     maps = jnp.transpose(value, (0, 1, 4, 2, 3, 5))
-    view_weight = valid_f / jnp.maximum(count, 1.0)[:, None, :]  # (B, V, N)
     out = sampling.deformable_sample_fused(maps, reference_uv, offsets, attention_weights, view_weight)
     return out, count > 0
   # One map per (batch, view, head): a free reshape after moving heads before (h, w).
@@ -252,9 +253,8 @@ def _deformable_attention_core(value, reference_uv, valid, offsets, attention_we
   samples = sample_fn(maps, locations)  # (B*V*heads, N, P, Ch)
   samples = samples.reshape(b, v, heads, n, points, head_dim)
 
-  # Fold the view mask and the 1/count average into the point weights, so the whole
-  # reduction over (views, points) is one multiply-sum over the samples.
-  view_weight = valid_f / jnp.maximum(count, 1.0)[:, None, :]  # (B, V, N)
+  # Fold the view weights into the point weights, so the whole reduction over (views,
+  # points) is one multiply-sum over the samples.
   weights = (
     jnp.transpose(attention_weights.astype(jnp.float32), (0, 2, 1, 3))[:, None]
     * view_weight[:, :, None, :, None]

@@ -28,7 +28,6 @@ import argparse
 import collections
 import json
 import re
-import sys
 from dataclasses import asdict, dataclass
 
 DTYPE_BYTES = {
@@ -205,4 +204,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-  sys.exit(0 if main() else 1)
+  main()

@@ -180,3 +180,10 @@ def test_evaluate_serves_a_checkpoint_beside_the_random_baseline(tmp_path, capsy
   assert (out / "summary.png").stat().st_size > 0
   with pytest.raises(FileNotFoundError, match="no such directory"):
     evaluate.main(["--checkpoint", str(tmp_path / "missing")])
+
+
+def test_evaluate_name_needs_a_checkpoint(capsys):
+  with pytest.raises(SystemExit) as exit_info:
+    evaluate.main(["--name=mine", "--policy=random"])
+  assert exit_info.value.code == 2
+  assert "--name names a --checkpoint policy" in capsys.readouterr().err

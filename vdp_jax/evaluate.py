@@ -150,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
   for b in baselines + ([args.require_better_than] if args.require_better_than else []):
     if b not in ("expert", "random"):
       raise SystemExit(f"--baselines / --require_better_than: expected expert or random, got {b!r}")
+  if args.name and not args.checkpoint:
+    parser.error("--name names a --checkpoint policy; without --checkpoint the name comes from --policy")
   if args.require_better_than and args.require_better_than not in baselines:
     baselines.append(args.require_better_than)
 

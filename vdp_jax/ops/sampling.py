@@ -472,10 +472,11 @@ def deformable_sample_fused(
   _check_features(maps, 6, "deformable_sample_fused", "(B, V, heads, H, W, Ch)")
   b, v, heads, height, width, channels = maps.shape
   n = reference_uv.shape[2] if reference_uv.ndim == 4 else -1
+  p = offsets.shape[3] if offsets.ndim == 5 else -1
   expected = {
     "reference_uv": (reference_uv, (b, v, n, 2)),
-    "offsets": (offsets, (b, n, heads, offsets.shape[3] if offsets.ndim == 5 else -1, 2)),
-    "attention_weights": (attention_weights, (b, n, heads, offsets.shape[3] if offsets.ndim == 5 else -1)),
+    "offsets": (offsets, (b, n, heads, p, 2)),
+    "attention_weights": (attention_weights, (b, n, heads, p)),
     "view_weights": (view_weights, (b, v, n)),
   }
   for name, (array, shape) in expected.items():

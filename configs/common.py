@@ -53,6 +53,10 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
   c.tokens.num_tokens = 200  # N
   c.tokens.hidden = 64
   c.tokens.num_conv_layers = 2
+  # Cubic kernel of the 3D convolutions, and of the last one (the N logits). The paper gives
+  # neither; the 3^3 logit head is 80% of the model's FLOPs at N = 200 (BENCHMARKS.md).
+  c.tokens.kernel = 3
+  c.tokens.logit_kernel = 3
   c.tokens.aux_weight = 0.1  # weight of the auxiliary BCE on the token weights (Sec. III-B)
   c.tokens.aux_radius = 0.04  # metres around the eef / gripper-change points marked positive
 

@@ -67,6 +67,27 @@ def test_tokens_shapes_weights_and_pooling_match_numpy():
   assert np.abs(np.asarray(other_weights) - weights[::-1]).max() > 1e-4
 
 
+def test_token_learner_pointwise_logit_head_matches_numpy():
+  """logit_kernel = 1 (a 1^3 last convolution): with one layer, each voxel's N logits are a
+  linear map of [F3d, text] at that voxel alone, so the weights are a float64 softmax of it."""
+  rng = np.random.default_rng(1)
+  f3d = rng.normal(size=(2,) + GRID + (CHANNELS,)).astype(np.float32)
+  text = rng.normal(size=(2, CHANNELS)).astype(np.float32)  # width C: concatenated as is
+  learner = tokens_lib.SpatialTokenLearner(
+    num_tokens=NUM_TOKENS, out_dim=OUT_DIM, num_conv_layers=1, logit_kernel=1
+  )
+  shapes = jax.eval_shape(lambda: learner.init(jax.random.PRNGKey(0), f3d, text))
+  params = jax.tree.map(lambda s: rng.normal(scale=0.5, size=s.shape).astype(s.dtype), shapes)
+  _, weights = jax.jit(learner.apply)(params, f3d, text)
+  kernel = np.asarray(params["params"]["conv_0"]["kernel"], np.float64)
+  assert kernel.shape == (1, 1, 1, 2 * CHANNELS, NUM_TOKENS)
+  x = np.concatenate([f3d, np.broadcast_to(text[:, None, None, None], f3d.shape)], -1).astype(np.float64)
+  logits = x.reshape(2, -1, 2 * CHANNELS) @ kernel[0, 0, 0] + np.asarray(params["params"]["conv_0"]["bias"])
+  expected = np.exp(logits - logits.max(1, keepdims=True))
+  expected = (expected / expected.sum(1, keepdims=True)).transpose(0, 2, 1).reshape((2, NUM_TOKENS) + GRID)
+  np.testing.assert_allclose(np.asarray(weights), expected, rtol=1e-4, atol=1e-6)
+
+
 def test_token_learner_bad_shapes():
   learner = tokens_lib.SpatialTokenLearner(num_tokens=NUM_TOKENS, out_dim=OUT_DIM)
   f3d = jnp.zeros((2,) + GRID + (CHANNELS,))

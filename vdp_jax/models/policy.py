@@ -177,6 +177,9 @@ class VolumeDPModel(nn.Module):
         out_dim=c.decoder.width,
         hidden=c.tokens.hidden,
         num_conv_layers=c.tokens.num_conv_layers,
+        # .get: configs saved before these fields existed used 3^3 kernels throughout.
+        kernel=c.tokens.get("kernel", 3),
+        logit_kernel=c.tokens.get("logit_kernel", 3),
         conv_rank=3 if ablation.representation == "volume" else 2,
         dtype=dtype,
       )

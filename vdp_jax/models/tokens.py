@@ -87,6 +87,9 @@ class SpatialTokenLearner(nn.Module):
       ``hidden`` and are followed by GroupNorm + GELU, the last maps to N logits. With 1,
       a single convolution maps F^g_3d to the logits.
     kernel: cubic kernel size of the convolutions (SAME padding).
+    logit_kernel: cubic kernel size of the last convolution (the N logits); None: ``kernel``.
+      The paper gives no kernel sizes. At N = 200 and 64,000 voxels a 3^3 logit head is 44 of
+      the model's 74.5 forward GFLOP per sample (BENCHMARKS.md); 1 makes it 27x cheaper.
     norm_groups: GroupNorm groups; must divide ``hidden``.
     conv_rank: spatial rank of the convolutions: 3 for the volume (B, X, Y, Z, C), 2 for
       the views' feature maps (B, V, h, w, C) of the image-representation ablation.
@@ -100,6 +103,7 @@ class SpatialTokenLearner(nn.Module):
   hidden: int = 64
   num_conv_layers: int = 2
   kernel: int = 3
+  logit_kernel: int | None = None
   norm_groups: int = 8
   conv_rank: int = 3
   dtype: Dtype = jnp.float32
@@ -148,9 +152,9 @@ class SpatialTokenLearner(nn.Module):
     x = jnp.concatenate([f3d.astype(self.dtype), text_volume], axis=-1)  # F^g_3d (2C)
 
     # flax's Conv treats every axis before the last conv_rank spatial ones as a batch axis.
-    conv = lambda feats, name: nn.Conv(
+    conv = lambda feats, name, kernel=self.kernel: nn.Conv(
       feats,
-      (self.kernel,) * self.conv_rank,
+      (kernel,) * self.conv_rank,
       padding="SAME",
       dtype=self.dtype,
       param_dtype=self.param_dtype,
@@ -162,7 +166,8 @@ class SpatialTokenLearner(nn.Module):
         num_groups=self.norm_groups, dtype=self.dtype, param_dtype=self.param_dtype, name=f"norm_{layer}"
       )(x)
       x = nn.gelu(x)
-    logits = conv(self.num_tokens, f"conv_{self.num_conv_layers - 1}")(x)  # (B, *S, N)
+    logit_kernel = self.kernel if self.logit_kernel is None else self.logit_kernel
+    logits = conv(self.num_tokens, f"conv_{self.num_conv_layers - 1}", logit_kernel)(x)  # (B, *S, N)
 
     # Softmax over voxels in float32: at 64,000 voxels a weight is ~1.6e-5 on average,
     # below bf16's resolution near the typical max. Token-major (B, N, V): on GPUs XLA runs

@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# Issue 6's comparison on one GPU: the five MJX tasks x three methods (seed 0) as 15 concurrent
+# launch/compare.py shards sharing the GPU (the quickstart models are far too small to fill it one
+# at a time). Datasets missing under $W/data are collected first, in parallel, with precomputed
+# instruction embeddings (the GPU host may lack the text encoder's weights); the table, plot and
+# JSON land in $W and are copied to $OUT, with a tarball of every report and metrics file that is
+# refreshed every 40 s, so a run cut short keeps what finished.
+#
+#   W=/tmp/cmp OUT=runs/compare_gpu STEPS=2000 TRAIN_S=470 bash launch/gpu/compare_one_gpu.sh
+#
+# TRAIN_S bounds each shard (train + evaluate); on timeout compare.py passes SIGTERM to the
+# trainer, which checkpoints, and the same command resumes. Planned cost: ~1.5 min collection and
+# compile, then training and 64-episode evaluation; never measured on a GPU yet.
+set -u
+PY=${PY:-python3}; STEPS=${STEPS:-2000}; TRAIN_S=${TRAIN_S:-470}; EVAL_EP=${EVAL_EP:-64}; EP=${EP:-100}
+W=${W:-/tmp/cmp}; OUT=${OUT:-runs/compare_gpu}; mkdir -p "$W/data" "$OUT"; L=$OUT/log.txt
+METHODS=${METHODS:-"volumedp,dit_block_policy,dp_small=diffusion_policy;model.unet.down_dims=(64,128,256)"}
+read -r -a TASKS <<< "${TASKS:-poke_cube place_sphere hook_cube stack_pyramid insert_peg}"
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_COMPILATION_CACHE_DIR=$W/jax_cache
+nvidia-smi --query-gpu=name,memory.total --format=csv >> "$L" 2>&1
+echo "=== $(date +%T) collect" >> "$L"
+for t in "${TASKS[@]}"; do
+  d=$W/data/${t}_64px_${EP}ep
+  [ -d "$d" ] || $PY launch/gpu/collect_with_embeddings.py --embeddings=launch/gpu/instruction_embeddings.json \
+    --task="$t" --episodes="$EP" --dst="$d" --image_size=64 --batch_size=20 --seed=0 > "$W/collect_$t.log" 2>&1 &
+done
+wait
+echo "=== $(date +%T) collected" >> "$L"
+snap() { (cd "$W" && tar czf "$OUT/runs.tgz" --exclude='*.gif' --ignore-failed-read compare.md compare.json ./*.log \
+  runs/*/*/*/eval_final runs/*/*/*/compare_result.json runs/*/*/*/metrics.jsonl 2>/dev/null); }
+(while sleep 40; do snap; done) &
+SNAP=$!
+CMP=($PY launch/compare.py --workdir="$W" --variant=quickstart --steps="$STEPS" --seeds=0 --episodes="$EP" --tasks="$(IFS=,; echo "${TASKS[*]}")"
+     --eval_episodes="$EVAL_EP" --set=eval.every=0 "--methods=$METHODS")
+runs=$(( ${#TASKS[@]} * $(echo "$METHODS" | sed 's/([^)]*)//g' | tr ',' '\n' | wc -l) ))
+PIDS=()
+for k in $(seq 0 $((runs - 1))); do
+  timeout -s TERM "$TRAIN_S" "${CMP[@]}" --shard="$k/$runs" > "$W/shard$k.log" 2>&1 &
+  PIDS+=($!)
+done
+wait "${PIDS[@]}"
+echo "=== $(date +%T) shards done" >> "$L"
+kill "$SNAP"
+"${CMP[@]}" --summary_only >> "$L" 2>&1
+cp "$W/compare.md" "$W/compare.json" "$W/compare.png" "$OUT/" 2>/dev/null
+snap
+echo "=== end $(date +%T)" >> "$L"

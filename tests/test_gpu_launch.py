@@ -23,8 +23,7 @@ def load_collector():
 
 def test_committed_table_covers_every_task_instruction():
   table = json.loads((GPU_DIR / "instruction_embeddings.json").read_text())
-  instructions = {envs._REGISTRY[task].instruction for task in envs.TASKS}
-  assert instructions == set(table)
+  assert set(envs.INSTRUCTIONS.values()) == set(table)
   for vector in table.values():
     assert len(vector) == 384 and np.isfinite(vector).all() and np.linalg.norm(vector) > 0.1
 

@@ -20,7 +20,7 @@ if __name__ == "__main__":
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--out", default="launch/gpu/instruction_embeddings.json")
   args = parser.parse_args()
-  instructions = sorted({envs.make(task, image_hw=(32, 32)).instruction for task in envs.TASKS})
+  instructions = sorted(set(envs.INSTRUCTIONS.values()))
   vectors = np.asarray(rlds.default_embed_fn()(instructions), np.float32)
   with open(args.out, "w") as f:
     json.dump({text: vec.tolist() for text, vec in zip(instructions, vectors)}, f)

@@ -28,6 +28,8 @@ for _cls in (PokeCube, PlaceSphere, HookCube, StackPyramid, InsertPeg):
   register(_cls)
 
 TASKS = tuple(_REGISTRY)
+# Each task's language instruction (a class attribute: no model is built to read it).
+INSTRUCTIONS = {name: cls.instruction for name, cls in _REGISTRY.items()}
 
 
 def make(name: str, config: EnvConfig | None = None, **fields) -> TabletopEnv:
@@ -45,6 +47,7 @@ __all__ = [
   "State",
   "TabletopEnv",
   "Perturbation",
+  "INSTRUCTIONS",
   "TASKS",
   "make",
   "register",

@@ -89,7 +89,7 @@ class SpatialTokenLearner(nn.Module):
     kernel: cubic kernel size of the convolutions (SAME padding).
     logit_kernel: cubic kernel size of the last convolution (the N logits); None: ``kernel``.
       The paper gives no kernel sizes. At N = 200 and 64,000 voxels a 3^3 logit head is 44 of
-      the model's 74.5 forward GFLOP per sample (BENCHMARKS.md); 1 makes it 27x cheaper.
+      the model's 74.5 forward GFLOP per sample (BENCHMARKS.md); 1 needs 27x fewer FLOPs.
     norm_groups: GroupNorm groups; must divide ``hidden``.
     conv_rank: spatial rank of the convolutions: 3 for the volume (B, X, Y, Z, C), 2 for
       the views' feature maps (B, V, h, w, C) of the image-representation ablation.

@@ -6,7 +6,10 @@ cd "$(dirname "$0")/.."
 bash launch/install.sh "text,data,sim,dev"
 export JAX_PLATFORMS=cpu
 set +e
-.venv/bin/python -m pytest -q "$@"
+# Two workers, one test file each at a time: the suite is nearly all single-threaded XLA compiles,
+# so two processes use a 2-core CI machine about twice as well (24.5 -> 13 min here); by file, so
+# a module's compiled fixtures are built once. VDP_TEST_WORKERS=0 runs in this one process.
+.venv/bin/python -m pytest -q -n "${VDP_TEST_WORKERS:-2}" --dist loadfile "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then

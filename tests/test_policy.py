@@ -9,6 +9,10 @@ import pytest
 from configs.common import model_config
 from vdp_jax.models.policy import VolumeDPPolicy
 
+# conftest.py compiles at XLA:CPU backend optimisation level 0; a program that runs for long is
+# compiled with full optimisation instead (these options override XLA_FLAGS for one compile).
+FULL_OPTIMIZATION = {"xla_backend_optimization_level": 3, "xla_llvm_disable_expensive_passes": False}
+
 
 @pytest.fixture(scope="module")
 def tiny():
@@ -96,7 +100,6 @@ def test_tiny_model_overfits_one_batch(tiny):
     losses = jax.vmap(lambda k: policy.compute_loss(p, batch, k)[1]["diffusion_loss"])(eval_keys)
     return losses.mean()
 
-  @jax.jit
   def train(p, s):
     def step(carry, i):
       p, s = carry
@@ -108,7 +111,8 @@ def test_tiny_model_overfits_one_batch(tiny):
     return p, s
 
   before = float(eval_loss(params))
-  trained, _ = train(params, opt_state)
+  # 300 steps: the one program here whose run time outweighs its compile time.
+  trained, _ = jax.jit(train).lower(params, opt_state).compile(FULL_OPTIMIZATION)(params, opt_state)
   after = float(eval_loss(trained))
   assert before > 0.5, before  # eps ~ N(0, 1): an untrained model's MSE is about 1
   assert after < 0.1 * before, (before, after)

@@ -58,6 +58,7 @@ command then resumes.
 
 --mode=print writes a shell script instead: the collect commands, the train commands (with the
 --launcher prefix) and the evaluate commands, in that order, then the --summary_only call.
+--mode=count prints the number of runs in the plan (the n of --shard=k/n for one run per process).
 """
 
 from __future__ import annotations
@@ -938,7 +939,7 @@ def main(argv: Sequence[str] | None = None, runner: Runner | None = None) -> int
   parser.add_argument(
     "--shard", default="0/1", help="k/n: run every n-th run from the k-th (n processes, e.g. one per GPU)"
   )
-  parser.add_argument("--mode", choices=("local", "print"), default="local")
+  parser.add_argument("--mode", choices=("local", "print", "count"), default="local")
   parser.add_argument("--launcher", default="", help="prefix of printed train commands (--mode=print)")
   parser.add_argument(
     "--summary_only", action="store_true", help="rebuild table, plot and JSON from --workdir"
@@ -962,7 +963,7 @@ def main(argv: Sequence[str] | None = None, runner: Runner | None = None) -> int
     shard = parse_shard(args.shard)
     tasks = parse_tasks(args.tasks) if args.tasks else list(TASKS)
     seeds = parse_seeds(args.seeds or "0,1,2")
-    workdir = args.workdir if args.mode == "print" else os.path.abspath(args.workdir)
+    workdir = args.workdir if args.mode != "local" else os.path.abspath(args.workdir)
     plan = build_plan(
       methods,
       tasks,
@@ -978,6 +979,9 @@ def main(argv: Sequence[str] | None = None, runner: Runner | None = None) -> int
     )
     if args.mode == "print":
       print(print_script(plan, args.launcher))
+      return 0
+    if args.mode == "count":
+      print(len(shard_points(plan)))
       return 0
     t0 = time.time()
     cache = os.path.join(workdir, "jax_cache") if args.jax_cache is None else args.jax_cache

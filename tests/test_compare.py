@@ -230,6 +230,21 @@ def test_print_mode_writes_the_script(capsys):
   assert lines[-1] == "python launch/compare.py --workdir=runs/c --summary_only"
 
 
+def test_count_mode_counts_the_runs_with_a_comma_inside_a_method_override(capsys, tmp_path):
+  """--mode=count is the n of --shard=k/n that launch/gpu/compare_one_gpu.sh starts, one run each:
+  a down_dims tuple's commas must not split the method list, and nothing is written."""
+  argv = [
+    f"--workdir={tmp_path / 'w'}",
+    "--methods=volumedp,dp_small=diffusion_policy;model.unet.down_dims=(64,128,256)",
+    "--tasks=poke_cube,insert_peg,hook_cube",
+    "--seeds=0,1",
+    "--mode=count",
+  ]
+  assert compare.main(argv) == 0
+  assert capsys.readouterr().out.strip() == str(2 * 3 * 2)
+  assert not (tmp_path / "w").exists()
+
+
 # ----------------------------------------------------------------------------- aggregation, table, plot
 def _rec(method, task, seed, status="done", rate=None, errors=()):
   r = {"method": method, "task": task, "seed": seed, "status": status, "reason": ""}

@@ -32,7 +32,7 @@ snap() { (cd "$W" && tar czf "$OUT/runs.tgz" --exclude='*.gif' --ignore-failed-r
 SNAP=$!
 CMP=($PY launch/compare.py --workdir="$W" --variant=quickstart --steps="$STEPS" --seeds=0 --episodes="$EP" --tasks="$(IFS=,; echo "${TASKS[*]}")"
      --eval_episodes="$EVAL_EP" --set=eval.every=0 "--methods=$METHODS")
-runs=$(( ${#TASKS[@]} * $(echo "$METHODS" | sed 's/([^)]*)//g' | tr ',' '\n' | wc -l) ))
+runs=$("${CMP[@]}" --mode=count 2>> "$L") || { echo "compare.py --mode=count failed" >> "$L"; kill "$SNAP"; exit 1; }
 PIDS=()
 for k in $(seq 0 $((runs - 1))); do
   timeout -s TERM "$TRAIN_S" "${CMP[@]}" --shard="$k/$runs" > "$W/shard$k.log" 2>&1 &

@@ -981,7 +981,7 @@ def main(argv: Sequence[str] | None = None, runner: Runner | None = None) -> int
       print(print_script(plan, args.launcher))
       return 0
     if args.mode == "count":
-      print(len(shard_points(plan)))
+      print(len(plan.points))
       return 0
     t0 = time.time()
     cache = os.path.join(workdir, "jax_cache") if args.jax_cache is None else args.jax_cache

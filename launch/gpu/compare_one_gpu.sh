@@ -1,17 +1,24 @@
 #!/usr/bin/env bash
-# Issue 6's comparison on one GPU: the five MJX tasks x three methods (seed 0) as 15 concurrent
-# launch/compare.py shards sharing the GPU (the quickstart models are far too small to fill it one
-# at a time). Datasets missing under $W/data are collected first, in parallel, with precomputed
-# instruction embeddings (the GPU host may lack the text encoder's weights); the table, plot and
-# JSON land in $W and are copied to $OUT, with a tarball of every report and metrics file that is
-# refreshed every 40 s, so a run cut short keeps what finished.
+# Issue 6's comparison on one GPU: the five MJX tasks x three methods (seed 0; SEEDS=1 on the
+# next call for the next seed) as 15 concurrent launch/compare.py shards sharing the GPU (the
+# quickstart models are far too small to fill it one at a time). Datasets missing under $W/data
+# are collected first, in parallel, with precomputed instruction embeddings (the GPU host may lack
+# the text encoder's weights); the table, plot and JSON land in $W and are copied to $OUT, with a
+# tarball of every report and metrics file that is refreshed every 40 s, so a run cut short keeps
+# what finished.
 #
 #   W=/tmp/cmp OUT=runs/compare_gpu STEPS=2000 TRAIN_S=470 bash launch/gpu/compare_one_gpu.sh
+#
+# One seed per call: on the 2-core CPU box the training seed moved a method's Poke Cube success
+# by up to 20 points (RESULTS.md), so a table needs SEEDS=0, SEEDS=1 and SEEDS=2 (three calls;
+# the demonstrations are the same, collect seed 0). SEEDS=0,1,2 in one call starts 45 shards,
+# never tried on one GPU.
 #
 # TRAIN_S bounds each shard (train + evaluate); on timeout compare.py passes SIGTERM to the
 # trainer, which checkpoints, and the same command resumes. Planned cost: ~1.5 min collection and
 # compile, then training and 64-episode evaluation; never measured on a GPU yet.
 set -u
+SEEDS=${SEEDS:-0}
 PY=${PY:-python3}; STEPS=${STEPS:-2000}; TRAIN_S=${TRAIN_S:-470}; EVAL_EP=${EVAL_EP:-64}; EP=${EP:-100}
 W=${W:-/tmp/cmp}; OUT=${OUT:-runs/compare_gpu}; mkdir -p "$W/data" "$OUT"; L=$OUT/log.txt
 METHODS=${METHODS:-"volumedp,dit_block_policy,dp_small=diffusion_policy;model.unet.down_dims=(64,128,256)"}
@@ -30,7 +37,7 @@ snap() { (cd "$W" && tar czf "$OUT/runs.tgz" --exclude='*.gif' --ignore-failed-r
   runs/*/*/*/eval_final runs/*/*/*/compare_result.json runs/*/*/*/metrics.jsonl 2>/dev/null); }
 (while sleep 40; do snap; done) &
 SNAP=$!
-CMP=($PY launch/compare.py --workdir="$W" --variant=quickstart --steps="$STEPS" --seeds=0 --episodes="$EP" --tasks="$(IFS=,; echo "${TASKS[*]}")"
+CMP=($PY launch/compare.py --workdir="$W" --variant=quickstart --steps="$STEPS" --seeds="$SEEDS" --episodes="$EP" --tasks="$(IFS=,; echo "${TASKS[*]}")"
      --eval_episodes="$EVAL_EP" --set=eval.every=0 "--methods=$METHODS")
 runs=$("${CMP[@]}" --mode=count 2>> "$L") || { echo "compare.py --mode=count failed" >> "$L"; kill "$SNAP"; exit 1; }
 PIDS=()

@@ -12,7 +12,9 @@
 # One seed per call: on the 2-core CPU box the training seed moved a method's Poke Cube success
 # by up to 20 points (RESULTS.md), so a table needs SEEDS=0, SEEDS=1 and SEEDS=2 (three calls;
 # the demonstrations are the same, collect seed 0). SEEDS=0,1,2 in one call starts 45 shards,
-# never tried on one GPU.
+# never tried on one GPU. The three-seed table: untar each call's runs.tgz into one folder D, then
+#   python launch/compare.py --workdir=D --seeds=0,1,2 <the same --variant/--steps/... flags> --summary_only
+# (checked on CPU with one seed's tarball: the missing seed shows as pending).
 #
 # TRAIN_S bounds each shard (train + evaluate); on timeout compare.py passes SIGTERM to the
 # trainer, which checkpoints, and the same command resumes. Planned cost: ~1.5 min collection and

@@ -16,6 +16,14 @@
 #   python launch/compare.py --workdir=D --seeds=0,1,2 <the same --variant/--steps/... flags> --summary_only
 # (checked on CPU with one seed's tarball: the missing seed shows as pending).
 #
+# The device image lacks MuJoCo, MJX, Brax and ml-collections (it has matplotlib, imageio, h5py):
+# carry those as cp312 wheels, 21 MB, made here with `bash ../shared/tools/device-wheels.sh
+# mujoco==4.0.1 brax==0.14.2 jaxopt glfw pyopengl` and then copying mujoco_core, mujoco-4,
+# mujoco_mjx, trimesh, ml_collections, brax, jaxopt, glfw and pyopengl from .whl into .whlB
+# (the full .whl, 43 MB, is too big beside the tree); start the command with
+#   python3 -m pip install -q --no-index --no-deps --target /tmp/site .whlB/*.whl && export PYTHONPATH=/tmp/site:$PWD
+# (imports checked on the CPU box with flask, tensorboardX and mujoco-studio hidden, as on the device).
+#
 # TRAIN_S bounds each shard (train + evaluate); on timeout compare.py passes SIGTERM to the
 # trainer, which checkpoints, and the same command resumes. Planned cost: ~1.5 min collection and
 # compile, then training and 64-episode evaluation; never measured on a GPU yet.

@@ -20,7 +20,7 @@
 # carry those as cp312 wheels, 21 MB, made here with `bash ../shared/tools/device-wheels.sh
 # mujoco==4.0.1 brax==0.14.2 jaxopt glfw pyopengl` and then copying mujoco_core, mujoco-4,
 # mujoco_mjx, trimesh, ml_collections, brax, jaxopt, glfw and pyopengl from .whl into .whlB
-# (the full .whl, 43 MB, is too big beside the tree); start the command with
+# (the full .whl, 43 MB, works too; these are what the comparison imports); start the command with
 #   python3 -m pip install -q --no-index --no-deps --target /tmp/site .whlB/*.whl && export PYTHONPATH=/tmp/site:$PWD
 # (imports checked on the CPU box with flask, tensorboardX and mujoco-studio hidden, as on the device).
 #

@@ -5,6 +5,7 @@ r"""Methods x MJX tasks x seeds: collect, train, evaluate, and the paper's Table
     python launch/compare.py ... --methods='volumedp,no_aux=model.tokens.aux_weight=0.0'
     python launch/compare.py ... --mode=print --launcher='sbatch launch/slurm.sbatch'  # cluster
     python launch/compare.py --workdir=runs/compare --summary_only                  # table again
+    python launch/compare.py ... --tasks=hook_cube --summary_name=compare_hook_cube  # its own table
 
 --methods is a comma list of items; each item is either
     METHOD                       one of bc, diffusion_policy, dit_block_policy, volumedp
@@ -38,6 +39,9 @@ unfinished training from its last checkpoint, and retries failures):
     compare.md, compare.json               the table and every run, rewritten after each run, so
                                            nothing finished is lost in a crash
     compare.png                            the bar plot, drawn at the end (and by --summary_only)
+                                           (--summary_name=NAME writes NAME.md/.json/.png instead,
+                                           so calls for different tasks or seeds sharing a workdir
+                                           keep their own tables)
     jax_cache/                             XLA's compilation cache shared by the runs (--jax_cache)
 
 A run is finished when its report exists; its training is finished when the checkpoint at
@@ -640,19 +644,20 @@ def write_outputs(
   seeds: Sequence[int],
   settings: Mapping[str, Any] | None = None,
   plot: bool = True,
+  name: str = "compare",
 ) -> str:
-  """compare.md, compare.json and (if `plot`) compare.png under `workdir`; returns the Markdown."""
+  """<name>.md, <name>.json and (if `plot`) <name>.png under `workdir`; returns the Markdown."""
   names = [m.name for m in methods]
   summary = aggregate(records, names, tasks)
   episodes = [r["episodes"] for r in records if r["status"] == "done" and r.get("episodes")]
   table = format_markdown(summary, methods, tasks, seeds, episodes)
   os.makedirs(workdir, exist_ok=True)
-  with open(os.path.join(workdir, "compare.md"), "w", encoding="utf-8") as f:
+  with open(os.path.join(workdir, f"{name}.md"), "w", encoding="utf-8") as f:
     f.write(table)
   if plot:
-    write_plot(summary, methods, tasks, os.path.join(workdir, "compare.png"))
+    write_plot(summary, methods, tasks, os.path.join(workdir, f"{name}.png"))
   _write_json(
-    os.path.join(workdir, "compare.json"),
+    os.path.join(workdir, f"{name}.json"),
     {
       "settings": dict(settings or {}),
       "methods": [{"name": m.name, "overrides": m.overrides} for m in methods],
@@ -792,6 +797,7 @@ def run_local(
   runner: Runner | None = None,
   log: Callable[[str], None] = print,
   shard: tuple[int, int] = (0, 1),
+  summary_name: str = "compare",
 ) -> list[dict]:
   """Task by task: collect its demonstrations once, then every method x seed; a failure is
   recorded and the next run goes on; the outputs are rewritten after every run.
@@ -833,10 +839,17 @@ def run_local(
         run_point(point, runner, log)
       # Table and JSON after every run (the plot at the end; --summary_only redraws it after a crash).
       write_outputs(
-        plan.workdir, plan_records(plan), plan.methods, plan.tasks, plan.seeds, plan.settings, False
+        plan.workdir,
+        plan_records(plan),
+        plan.methods,
+        plan.tasks,
+        plan.seeds,
+        plan.settings,
+        plot=False,
+        name=summary_name,
       )
   records = plan_records(plan)
-  write_outputs(plan.workdir, records, plan.methods, plan.tasks, plan.seeds, plan.settings)
+  write_outputs(plan.workdir, records, plan.methods, plan.tasks, plan.seeds, plan.settings, name=summary_name)
   return records
 
 
@@ -873,10 +886,19 @@ def _ordered(found: Iterable[str], order: Sequence[str]) -> list[str]:
   return [x for x in dict.fromkeys(order) if x in found] + sorted(found - set(order))
 
 
-def discover(workdir: str) -> tuple[list[Method], list[str], list[int]]:
-  """Methods, tasks and seeds of the run directories under <workdir>/runs (compare.json's order
-  and method definitions first, then the paper's order)."""
-  saved = _read_json(os.path.join(workdir, "compare.json")) or {}
+def saved_summary(workdir: str, name: str = "compare") -> dict[str, Any]:
+  """<workdir>/<name>.json, else compare.json (the default call's), else {}."""
+  for candidate in dict.fromkeys((name, "compare")):
+    saved = _read_json(os.path.join(workdir, f"{candidate}.json"))
+    if saved is not None:
+      return saved
+  return {}
+
+
+def discover(workdir: str, name: str = "compare") -> tuple[list[Method], list[str], list[int]]:
+  """Methods, tasks and seeds of the run directories under <workdir>/runs (the saved summary's
+  order and method definitions first, see `saved_summary`, then the paper's order)."""
+  saved = saved_summary(workdir, name)
   root = os.path.join(workdir, "runs")
   found_methods, found_tasks, found_seeds = set(), set(), set()
   definitions = {m["name"]: m.get("overrides", {}) for m in saved.get("methods", [])}
@@ -944,20 +966,30 @@ def main(argv: Sequence[str] | None = None, runner: Runner | None = None) -> int
   parser.add_argument(
     "--summary_only", action="store_true", help="rebuild table, plot and JSON from --workdir"
   )
+  parser.add_argument(
+    "--summary_name",
+    default="compare",
+    help="base name of the table, JSON and plot under --workdir (default compare: compare.md/.json/.png)",
+  )
   args = parser.parse_args(argv)
+  name = args.summary_name
+  if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name) or name.endswith((".md", ".json", ".png")):
+    parser.error(
+      f"--summary_name={name!r}: expected a file base name (letters, digits, _ . -; no folder, no extension)"
+    )
 
   try:
     if args.summary_only:
-      methods, tasks, seeds = discover(args.workdir)
+      methods, tasks, seeds = discover(args.workdir, name)
       if args.methods:
         methods = parse_methods(args.methods)
       tasks = parse_tasks(args.tasks) if args.tasks else tasks
       seeds = parse_seeds(args.seeds) if args.seeds else seeds
       if not (methods and tasks and seeds):
         parser.error(f"--summary_only: no runs under {os.path.join(args.workdir, 'runs')}")
-      saved = _read_json(os.path.join(args.workdir, "compare.json")) or {}
+      saved = saved_summary(args.workdir, name)
       records = summary_records(args.workdir, methods, tasks, seeds)
-      print(write_outputs(args.workdir, records, methods, tasks, seeds, saved.get("settings")))
+      print(write_outputs(args.workdir, records, methods, tasks, seeds, saved.get("settings"), name=name))
       return 0
     methods = parse_methods(args.methods or DEFAULT_METHODS)
     shard = parse_shard(args.shard)
@@ -978,7 +1010,8 @@ def main(argv: Sequence[str] | None = None, runner: Runner | None = None) -> int
       collect_batch_size=args.collect_batch_size,
     )
     if args.mode == "print":
-      print(print_script(plan, args.launcher))
+      summary_argv = [] if name == "compare" else [f"--summary_name={name}"]
+      print(print_script(plan, args.launcher, summary_argv))
       return 0
     if args.mode == "count":
       print(len(plan.points))
@@ -988,16 +1021,18 @@ def main(argv: Sequence[str] | None = None, runner: Runner | None = None) -> int
     _ACTIVE["signal"] = None
     previous = signal.signal(signal.SIGTERM, _forward_signal)
     try:
-      records = run_local(plan, runner or subprocess_runner(cache), shard=shard)
+      records = run_local(plan, runner or subprocess_runner(cache), shard=shard, summary_name=name)
     finally:
       signal.signal(signal.SIGTERM, previous)
   except ValueError as err:
     parser.error(str(err))
   except Interrupted as stop:
-    write_outputs(plan.workdir, plan_records(plan), plan.methods, plan.tasks, plan.seeds, plan.settings)
+    write_outputs(
+      plan.workdir, plan_records(plan), plan.methods, plan.tasks, plan.seeds, plan.settings, name=name
+    )
     print(f"launch/compare.py: {stop}; the same command resumes ({plan.workdir})", file=sys.stderr)
     return 128 + int(_ACTIVE["signal"])
-  with open(os.path.join(plan.workdir, "compare.md"), encoding="utf-8") as f:
+  with open(os.path.join(plan.workdir, f"{name}.md"), encoding="utf-8") as f:
     print(f.read())
   mine = {p["run_dir"] for p in shard_points(plan, shard)}
   failed = [r for r in records if r["status"] != "done" and r["run_dir"] in mine]

@@ -519,3 +519,37 @@ def test_shards_split_the_runs_and_each_writes_the_whole_table(tmp_path):
   compare.run_local(plan, runner, log=lambda _: None, shard=(0, 2))
   assert [c for c in runner.calls if c[0] == "collect"] == []  # the dataset is there
   assert "| VolumeDP | **62.5** ± 17.7 | **62.5** |" in (tmp_path / "compare.md").read_text()
+
+
+def test_summary_name_keeps_each_calls_table_in_a_shared_workdir(tmp_path, capsys):
+  common = [f"--workdir={tmp_path}", "--methods=volumedp,bc", "--tasks=poke_cube", "--steps=3"]
+  for seed in (0, 1):
+    code = compare.main(
+      [*common, f"--seeds={seed}", f"--summary_name=compare_seed{seed}"], runner=FakeRunner()
+    )
+    assert code == 0
+  # FakeRunner's rates: volumedp 0.5 + 0.25 * seed, bc 0.25 + 0.25 * seed.
+  seed0 = (tmp_path / "compare_seed0.md").read_text()
+  seed1 = (tmp_path / "compare_seed1.md").read_text()
+  assert "| VolumeDP | **50.0** | **50.0** |" in seed0 and "| BC | 25.0 | 25.0 |" in seed0
+  assert "| VolumeDP | **75.0** | **75.0** |" in seed1 and "| BC | 50.0 | 50.0 |" in seed1
+  assert json.loads((tmp_path / "compare_seed1.json").read_text())["seeds"] == [1]
+  assert (tmp_path / "compare_seed0.png").stat().st_size > 0 and (tmp_path / "compare_seed1.png").exists()
+  assert not (tmp_path / "compare.md").exists()  # the default name is left alone
+  capsys.readouterr()
+  # Both seeds in one table; the method definitions come from compare_seed1.json (no compare.json).
+  assert compare.main([f"--workdir={tmp_path}", "--summary_only", "--summary_name=both"]) == 0
+  both = (tmp_path / "both.md").read_text()
+  assert "| VolumeDP | **62.5** ± 17.7 | **62.5** |" in both and "| BC | 37.5 ± 17.7 | 37.5 |" in both
+  assert (tmp_path / "compare_seed0.md").read_text() == seed0
+  # The printed script's last line rebuilds the same named table.
+  assert compare.main([*common, "--seeds=0", "--mode=print", "--summary_name=compare_seed0"]) == 0
+  last = capsys.readouterr().out.strip().splitlines()[-1]
+  assert last == f"python launch/compare.py --workdir={tmp_path} --summary_only --summary_name=compare_seed0"
+
+
+@pytest.mark.parametrize("name", ["", "runs/x", "table.md", "../up", "-x"])
+def test_bad_summary_names_are_refused(tmp_path, capsys, name):
+  with pytest.raises(SystemExit):
+    compare.main([f"--workdir={tmp_path}", "--summary_only", f"--summary_name={name}"])
+  assert "--summary_name" in capsys.readouterr().err

@@ -591,15 +591,16 @@ def format_markdown(
   return "\n".join(lines) + "\n"
 
 
-def write_plot(
-  summary: Mapping[str, Any], methods: Sequence[Method], tasks: Sequence[str], path: str
-) -> None:
-  """Grouped bars (one group per task and the average, one bar per method), std error bars;
-  a cell without a finished seed is written as 'failed' or left empty (pending)."""
+def plot_figure(summary: Mapping[str, Any], methods: Sequence[Method], tasks: Sequence[str]):
+  """Grouped bars (one group per task and the average, one bar per method), std error bars, and
+  each finished seed's rate as a black dot on its bar (with a handful of seeds the spread is
+  better seen than summarised); a cell without a finished seed is written as 'failed' or left
+  empty (pending). Returns the matplotlib figure (Agg backend)."""
   import matplotlib  # pylint: disable=import-outside-toplevel
 
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  from matplotlib.lines import Line2D  # pylint: disable=import-outside-toplevel
   from matplotlib.patches import Patch  # pylint: disable=import-outside-toplevel
 
   columns = [task_label(t) for t in tasks] + ["Average"]
@@ -621,6 +622,17 @@ def write_plot(
     )
     ax.bar_label(bars, fmt="%.0f", fontsize=6, padding=1)
     for j, cell in enumerate(cells):
+      if len(cell["rates"]) > 1:
+        # Spread over the middle half of the bar so equal rates stay distinguishable.
+        offsets = [width * (k / (len(cell["rates"]) - 1) - 0.5) / 2 for k in range(len(cell["rates"]))]
+        ax.scatter(
+          [xs[j] + o for o in offsets],
+          [100 * r for r in cell["rates"]],
+          s=9,
+          color="black",
+          zorder=3,
+          label="_seed",
+        )
       if cell["mean"] is None and cell["failed"]:
         ax.text(xs[j], 2, "failed", rotation=90, ha="center", va="bottom", fontsize=7, color="red")
   ax.set_xticks(range(len(columns)), columns)
@@ -628,9 +640,20 @@ def write_plot(
   ax.set_ylim(0, 105)
   # Patches, not the bars: a method without any finished run still gets its own colour.
   handles = [Patch(color=f"C{i % 10}", label=m.label) for i, m in enumerate(methods)]
+  handles.append(Line2D([], [], marker="o", linestyle="", markersize=3, color="black", label="one seed"))
   ax.legend(handles=handles, fontsize=8)
   ax.set_title("MJX tasks: mean ± std over seeds")
   fig.tight_layout()
+  return fig
+
+
+def write_plot(
+  summary: Mapping[str, Any], methods: Sequence[Method], tasks: Sequence[str], path: str
+) -> None:
+  """`plot_figure` as a PNG at `path`."""
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+
+  fig = plot_figure(summary, methods, tasks)
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   fig.savefig(path, dpi=120)
   plt.close(fig)

@@ -329,6 +329,24 @@ def test_plot_is_written(tmp_path):
   assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
 
 
+def test_plot_shows_every_finished_seed_as_a_dot():
+  import matplotlib.pyplot as plt
+
+  summary = compare.aggregate(RECORDS, [m.name for m in METHODS], TASKS)
+  fig = compare.plot_figure(summary, METHODS, TASKS)
+  ax = fig.axes[0]
+  dots = sorted(
+    (round(float(y), 6) for c in ax.collections if c.get_label() == "_seed" for _, y in c.get_offsets())
+  )
+  plt.close(fig)
+  # Cells with two or more finished seeds: volumedp poke (50, 75, 100), volumedp hook (20, 40;
+  # seed 2 failed), bc poke (0, 0, 30); one-seed cells (no_aux) are their bar alone.
+  assert dots == [0.0, 0.0, 20.0, 30.0, 40.0, 50.0, 75.0, 100.0]
+  bar_heights = sorted(round(p.get_height(), 6) for p in ax.patches)
+  # Bars: bc poke 10 (bc hook pending, no average); volumedp 75, 30, average 52.5; no_aux 60, 30, 45.
+  assert bar_heights == [10.0, 30.0, 30.0, 45.0, 52.5, 60.0, 75.0]
+
+
 # ----------------------------------------------------------------------------- summary, local runs
 def _write(path, data):
   os.makedirs(os.path.dirname(path), exist_ok=True)

@@ -555,7 +555,7 @@ def test_summary_name_keeps_each_calls_table_in_a_shared_workdir(tmp_path, capsy
   assert (tmp_path / "compare_seed0.png").stat().st_size > 0 and (tmp_path / "compare_seed1.png").exists()
   assert not (tmp_path / "compare.md").exists()  # the default name is left alone
   capsys.readouterr()
-  # Both seeds in one table; the method definitions come from compare_seed1.json (no compare.json).
+  # Both seeds in one table (no both.json or compare.json: the methods come from the run directories).
   assert compare.main([f"--workdir={tmp_path}", "--summary_only", "--summary_name=both"]) == 0
   both = (tmp_path / "both.md").read_text()
   assert "| VolumeDP | **62.5** ± 17.7 | **62.5** |" in both and "| BC | 37.5 ± 17.7 | 37.5 |" in both

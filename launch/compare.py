@@ -474,6 +474,7 @@ def read_run(directory: str, method: str, task: str, seed: int) -> dict[str, Any
       episodes=report.get("episodes"),
       mean_length=report.get("mean_length"),
       errors=list(report.get("errors", [])),
+      subgoal_rates=dict(report.get("subgoal_rates", {})),
     )
     return record
   if result.get("status") == "failed":
@@ -483,8 +484,10 @@ def read_run(directory: str, method: str, task: str, seed: int) -> dict[str, Any
 
 # ----------------------------------------------------------------------------- aggregation
 def aggregate(records: Iterable[Mapping[str, Any]], methods: Sequence[str], tasks: Sequence[str]) -> dict:
-  """Per (method, task): rates of finished seeds, mean, sample std, failed / pending seeds;
-  per method: the average of the task means (None unless every task has one). Fractions, not %."""
+  """Per (method, task): rates of finished seeds, mean, sample std, failed / pending seeds, and
+  per intermediate stage the mean over finished seeds of the fraction of episodes that reached
+  it ("subgoals", from the reports' subgoal_rates); per method: the average of the task means
+  (None unless every task has one). Fractions, not %."""
   by_key: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
   for r in records:
     by_key.setdefault((r["method"], r["task"]), []).append(r)
@@ -496,6 +499,10 @@ def aggregate(records: Iterable[Mapping[str, Any]], methods: Sequence[str], task
       runs = sorted(by_key.get((method, task), []), key=lambda r: r["seed"])
       done = [r for r in runs if r["status"] == "done"]
       rates = [float(r["success_rate"]) for r in done]
+      stages: dict[str, list[float]] = {}
+      for r in done:
+        for stage, rate in (r.get("subgoal_rates") or {}).items():
+          stages.setdefault(stage, []).append(float(rate))
       cells[method][task] = {
         "rates": rates,
         "seeds": [r["seed"] for r in done],
@@ -505,6 +512,7 @@ def aggregate(records: Iterable[Mapping[str, Any]], methods: Sequence[str], task
         "mean": statistics.fmean(rates) if rates else None,
         "std": statistics.stdev(rates) if len(rates) > 1 else None,
         "nonfinite_physics": any(r.get("errors") for r in done),
+        "subgoals": {stage: statistics.fmean(v) for stage, v in stages.items()},
       }
     means = [cells[method][t]["mean"] for t in tasks]
     average[method] = statistics.fmean(means) if means and all(m is not None for m in means) else None
@@ -567,6 +575,7 @@ def format_markdown(
       pct = round(100 * avg, 1)
       row.append(f"**{pct:.1f}**" if best_avg is not None and pct == best_avg else f"{pct:.1f}")
     lines.append(f"| {method.label} | " + " | ".join(row) + " |")
+  lines += format_subgoals(summary, methods, tasks)
   variants = [m for m in methods if m.name not in METHODS]
   if variants:
     lines += ["", "Variants:"]
@@ -589,6 +598,36 @@ def format_markdown(
       "Failed runs: " + ", ".join(f"{n}/{t}/seed{s}" for n, t, s in failures) + " (reasons in compare.json).",
     ]
   return "\n".join(lines) + "\n"
+
+
+def format_subgoals(summary: Mapping[str, Any], methods: Sequence[Method], tasks: Sequence[str]) -> list[str]:
+  """Markdown lines of one table per task whose runs report intermediate stages (the envs'
+  ``subgoal_names``): % of episodes that ever reached each stage, mean over finished seeds, and
+  the success rate beside them. Where every method scores 0 this is what tells them apart."""
+  lines: list[str] = []
+  for task in tasks:
+    stages = list(
+      dict.fromkeys(s for m in methods for s in summary["cells"][m.name][task].get("subgoals", {}))
+    )
+    if not stages:
+      continue
+    if not lines:
+      lines += [
+        "",
+        "Intermediate stages: % of evaluation episodes that ever reached each, mean over the finished seeds "
+        "whose reports have them (the success column: over all finished seeds).",
+      ]
+    lines += ["", f"{task_label(task)}:", "", "| Method | " + " | ".join(stages) + " | success |"]
+    lines.append("|---|" + "---:|" * (len(stages) + 1))
+    for m in methods:
+      cell = summary["cells"][m.name][task]
+      if cell["mean"] is None:
+        continue
+      values = [cell["subgoals"].get(s) for s in stages] + [cell["mean"]]
+      lines.append(
+        f"| {m.label} | " + " | ".join("–" if v is None else f"{100 * v:.1f}" for v in values) + " |"
+      )
+  return lines
 
 
 def plot_figure(summary: Mapping[str, Any], methods: Sequence[Method], tasks: Sequence[str]):

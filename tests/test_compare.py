@@ -319,6 +319,48 @@ def test_markdown_table_text():
   )
 
 
+def test_stage_tables_average_the_seeds_subgoal_rates_by_hand(tmp_path, capsys):
+  records = [
+    {
+      **_rec("volumedp", "insert_peg", 0, rate=0.0),
+      "subgoal_rates": {"peg_lifted": 0.5, "peg_over_hole": 0.1},
+    },
+    {
+      **_rec("volumedp", "insert_peg", 1, rate=0.1),
+      "subgoal_rates": {"peg_lifted": 0.75, "peg_over_hole": 0.2},
+    },
+    {**_rec("bc", "insert_peg", 0, rate=0.0), "subgoal_rates": {"peg_lifted": 0.0, "peg_over_hole": 0.0}},
+    _rec("bc", "insert_peg", 1, status="failed"),
+    _rec("volumedp", "poke_cube", 0, rate=0.5),  # a report without stages: no stage table
+  ]
+  summary = compare.aggregate(records, ["bc", "volumedp"], ["poke_cube", "insert_peg"])
+  # (0.5 + 0.75) / 2 and (0.1 + 0.2) / 2; the failed seed adds nothing.
+  assert summary["cells"]["volumedp"]["insert_peg"]["subgoals"] == pytest.approx(
+    {"peg_lifted": 0.625, "peg_over_hole": 0.15}
+  )
+  assert summary["cells"]["bc"]["insert_peg"]["subgoals"] == {"peg_lifted": 0.0, "peg_over_hole": 0.0}
+  assert summary["cells"]["volumedp"]["poke_cube"]["subgoals"] == {}
+  methods = [Method("bc", {"model.method": "bc"}), Method("volumedp", {"model.method": "volumedp"})]
+  lines = compare.format_subgoals(summary, methods, ["poke_cube", "insert_peg"])
+  assert "\n".join(lines) == (
+    "\nIntermediate stages: % of evaluation episodes that ever reached each, mean over the finished seeds "
+    "whose reports have them (the success column: over all finished seeds).\n"
+    "\nInsert Peg:\n\n"
+    "| Method | peg_lifted | peg_over_hole | success |\n"
+    "|---|---:|---:|---:|\n"
+    "| BC | 0.0 | 0.0 | 0.0 |\n"
+    "| VolumeDP | 62.5 | 15.0 | 5.0 |"
+  )
+  # From evaluation reports on disk to compare.md: read_run carries subgoal_rates through.
+  report = tmp_path / "runs/volumedp/insert_peg/seed0/eval_final/insert_peg_volumedp.json"
+  _write(
+    str(report), {"success_rate": 0.0, "episodes": 8, "errors": [], "subgoal_rates": {"peg_lifted": 0.25}}
+  )
+  assert compare.main([f"--workdir={tmp_path}", "--summary_only"]) == 0
+  assert "| VolumeDP | 25.0 | 0.0 |\n" in (tmp_path / "compare.md").read_text()
+  capsys.readouterr()
+
+
 def test_plot_is_written(tmp_path):
   records = [*RECORDS, *(_rec("dit_block_policy", t, 0, status="failed") for t in TASKS)]
   methods = [*METHODS, Method("dit_block_policy", {"model.method": "dit_block_policy"})]

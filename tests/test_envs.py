@@ -43,7 +43,7 @@ class Rollout:
     self.env = envs.make(name, image_hw=HW, depth=True)
     self.rollout = collect.make_rollout(self.env, compiler_options=FAST_COMPILE)
     self.keys = collect.batch_keys(SEED, 0, BATCH)
-    self.obs, self.actions, self.success, self.nan, self.state0 = self.rollout(self.keys)
+    self.obs, self.actions, self.success, self.nan, self.state0, self.subgoals = self.rollout(self.keys)
     self.states = self.obs["state"]
 
 
@@ -84,6 +84,23 @@ def test_step_no_nan_and_state_layout(run):
 def test_expert_solves_task(run):
   success = np.asarray(run.success).any(axis=0)
   assert success.all(), f"{run.env.name}: expert failed on seeds {np.nonzero(~success)[0]}"
+
+
+def test_expert_passes_every_subgoal_and_none_hold_at_reset(run):
+  """Each task's intermediate stages (env.subgoals): none holds in the reset layout, and the
+  expert, which solves every episode, passes every stage on the way (so no predicate is
+  unreachable or misnamed); a stage reached means a prefix of the task was done."""
+  env = run.env
+  assert len(env.subgoal_names) >= 2, f"{env.name}: expected intermediate stages"
+  reset = np.asarray(run.state0.info["subgoals"])
+  assert reset.shape == (BATCH, len(env.subgoal_names)) and not reset.any(), f"{env.name}: {reset}"
+  reached = np.asarray(run.subgoals).any(axis=0)  # (B, K) over the episode
+  missed = {env.subgoal_names[k] for _, k in zip(*np.nonzero(~reached))}
+  assert reached.all(), f"{env.name}: the expert never reached {sorted(missed)}"
+  # Every stage is reached no later than the first success (the stages lead up to it).
+  first_success = np.asarray(run.success).argmax(axis=0)
+  first_stage = np.asarray(run.subgoals).argmax(axis=0)  # (B, K)
+  assert (first_stage <= first_success[:, None]).all(), f"{env.name}: {first_stage} vs {first_success}"
 
 
 def test_state_axis_angle_matches_hand_quaternion(run):

@@ -65,12 +65,17 @@ def test_expert_random_and_nan_policies_through_one_evaluator(env, tmp_path):
   assert results["success"].tolist()[:2] == [True, False]  # expert solves, random does not
   assert results["bad_action"].tolist() == [False, False, True]
   assert not results["nan"].any()
+  # The expert passes every stage of the push; random actions never move the cube 2 cm goalwards.
+  assert env.subgoal_names == ("cube_pushed_2cm", "cube_halfway")
+  assert results["subgoals"].shape == (3, 2) and results["subgoals"][0].all()
+  assert not results["subgoals"][1].any()
   with pytest.raises(PolicyOutputError, match=r"non-finite actions in episodes \[2\]"):
     summarize(env, results, config, "mixed")
   # Without the NaN episode the report is well formed: expert 1 of 2 = 50% with a Wilson CI.
   clean = {k: (v[:2] if k != "frames" and k != "initial_frame" else v) for k, v in results.items()}
   report = summarize(env, clean, dataclasses.replace(config, num_episodes=2), "expert_random")
   assert report["success_rate"] == 0.5 and report["errors"] == []
+  assert report["subgoal_rates"] == {"cube_pushed_2cm": 0.5, "cube_halfway": 0.5}
   assert report["lengths"][1] == env.episode_length and 1 <= report["lengths"][0] < env.episode_length
   frames = np.asarray(results["frames"])
   assert frames.shape == (env.episode_length, 2, *HW, 3) and frames.dtype == np.uint8
@@ -87,9 +92,11 @@ def test_nan_physics_is_reported_as_error(env):
     "first_success": np.array([10, -1]),
     "nan": np.array([False, True]),
     "bad_action": np.array([False, False]),
+    "subgoals": np.array([[True, False], [True, True]]),
   }
   report = summarize(env, results, EvalConfig(num_episodes=2), "x")
   assert report["success_rate"] == 1.0  # the blown-up episode is excluded, not a failure
+  assert report["subgoal_rates"] == {"cube_pushed_2cm": 1.0, "cube_halfway": 0.0}
   assert "non-finite physics in episodes [1]" in report["errors"][0]
 
 

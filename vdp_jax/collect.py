@@ -32,7 +32,8 @@ def make_rollout(env: envs.TabletopEnv, compiler_options: dict | None = None) ->
   """Jitted batched expert rollout (``compiler_options`` go to ``jax.jit``).
 
   keys (B, 2) -> (obs per key (T, B, ...) seen before each action, actions (T, B, 7),
-  success (T, B) after each action, nan (T, B), the initial batched State).
+  success (T, B) after each action, nan (T, B), the initial batched State, subgoals (T, B, K)
+  after each action: the env's ``subgoal_names`` stages).
   """
 
   def rollout(keys):
@@ -41,11 +42,11 @@ def make_rollout(env: envs.TabletopEnv, compiler_options: dict | None = None) ->
     def body(s, _):
       action = jax.vmap(env.expert_policy)(s)
       nxt = jax.vmap(env.step)(s, action)
-      return nxt, (s.obs, action, nxt.info["success"], nxt.info["nan"])
+      return nxt, (s.obs, action, nxt.info["success"], nxt.info["nan"], nxt.info["subgoals"])
 
     # The observation after the final action is never paired with an action: dropped.
-    _, (obs, actions, success, nan) = jax.lax.scan(body, state, None, length=env.episode_length)
-    return obs, actions, success, nan, state
+    _, (obs, actions, success, nan, subgoals) = jax.lax.scan(body, state, None, length=env.episode_length)
+    return obs, actions, success, nan, state, subgoals
 
   return jax.jit(rollout, compiler_options=compiler_options)
 
@@ -119,7 +120,7 @@ def collect(
   produced = attempted = 0
   for b in range(max_batches):
     t0 = time.time()
-    obs, actions, success, nan, _ = jax.device_get(rollout(batch_keys(seed, b, batch_size)))
+    obs, actions, success, nan, _, _ = jax.device_get(rollout(batch_keys(seed, b, batch_size)))
     if np.asarray(nan).any():
       bad = np.nonzero(np.asarray(nan).any(axis=0))[0]
       raise FloatingPointError(f"collect: non-finite physics in {env.name} batch {b}, envs {bad}")

@@ -12,7 +12,8 @@ language_embedding (D,))`` for any object with ``sample_actions``. ``--baselines
 runs those through the same rollout program on the same reset seeds, so the numbers compare.
 
 Writes ``<out>/<task>_<policy>.json`` (success rate with a 95% Wilson interval, episode
-lengths), ``<task>_<policy>.gif`` (a few rollouts) and ``summary.png`` (all policies). Exit
+lengths, the fraction of episodes that reached each of the task's intermediate stages,
+``subgoal_rates``), ``<task>_<policy>.gif`` (a few rollouts) and ``summary.png`` (all policies). Exit
 status 2 if any episode had non-finite physics (reported as an error, not counted as a
 failure); 1 if ``--require_better_than=<baseline>`` and the policy's success rate is not above it.
 """
@@ -180,6 +181,9 @@ def main(argv: list[str] | None = None) -> int:
       f"(95% CI [{lo:.3f}, {hi:.3f}]) over {report['episodes']} episodes, mean length "
       f"{report['mean_length']:.1f}, {report['seconds']:.1f}s"
     )
+    if report.get("subgoal_rates"):
+      stages = ", ".join(f"{k} {v:.3f}" for k, v in report["subgoal_rates"].items())
+      print(f"  reached at least once: {stages}")
   print(json.dumps({r["policy"]: r["success_rate"] for r in reports}))
   errors = [e for r in reports for e in r["errors"]]
   for err in errors:

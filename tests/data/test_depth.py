@@ -35,7 +35,7 @@ def env():
 
 def _reset_rollout(env, num_steps):
   """``collect.make_rollout``'s contract (keys (B, 2) -> obs (T, B, ...), actions, success, nan,
-  state) with step t of each episode an independent reset; the last step succeeds."""
+  state, subgoals) with step t of each episode an independent reset; the last step succeeds."""
   reset = jax.jit(jax.vmap(env.reset), compiler_options=FAST_COMPILE)
 
   def run(keys):
@@ -45,7 +45,8 @@ def _reset_rollout(env, num_steps):
     moving = jnp.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])  # never a no-op: every step is kept
     actions = jnp.broadcast_to(moving, (num_steps, batch, 7))
     success = jnp.broadcast_to((jnp.arange(num_steps) == num_steps - 1)[:, None], (num_steps, batch))
-    return obs, actions, success, jnp.zeros((num_steps, batch), bool), state
+    subgoals = jnp.zeros((num_steps, batch, len(env.subgoal_names)), bool)
+    return obs, actions, success, jnp.zeros((num_steps, batch), bool), state, subgoals
 
   return run
 

@@ -193,6 +193,21 @@ class TabletopEnv(brax_base.Env, abc.ABC):
     (``expert_chunk``) and stays valid when executed open loop.
     """
 
+  # Ordered intermediate stages of the task, named for reports (``subgoals``).
+  subgoal_names: tuple[str, ...] = ()
+
+  def subgoals(self, data: mjx.Data, info: dict[str, Any]) -> jax.Array:
+    """(K,) bool, K = len(subgoal_names): which intermediate stages hold on the current state.
+
+    Success says only whether the task ended well; when every policy scores 0 (a short training
+    budget on a long-horizon task) these say how far each got. They are measured on the physics
+    state (object poses, not the commanded pose), carried as ``info["subgoals"]``, and the
+    evaluator reports the fraction of episodes that ever reached each. Not in the paper, which
+    reports success only. Default: no stages.
+    """
+    del data, info
+    return jnp.zeros((0,), bool)
+
   def init_tcp(self, rng: jax.Array) -> jax.Array:
     """Initial TCP position (3,) of an episode; tasks may widen it."""
     return jnp.asarray(self.home(), jnp.float32)
@@ -251,6 +266,7 @@ class TabletopEnv(brax_base.Env, abc.ABC):
       **task_info,
     }
     info["success"] = self.success(data, info)
+    info["subgoals"] = self._checked_subgoals(data, info)
     obs, info = self._observe(data, info)
     zero = jnp.zeros(())
     return State(
@@ -309,6 +325,7 @@ class TabletopEnv(brax_base.Env, abc.ABC):
     )
     success = self.success(data, info) & ~info["nan"]
     info["success"] = success
+    info["subgoals"] = self._checked_subgoals(data, info)
     obs, info = self._observe(data, info)
     done = (success | info["nan"]).astype(jnp.float32)
     return state.replace(
@@ -319,6 +336,15 @@ class TabletopEnv(brax_base.Env, abc.ABC):
       metrics={"success": success.astype(jnp.float32)},
       info=info,
     )
+
+  def _checked_subgoals(self, data, info):
+    stages = jnp.asarray(self.subgoals(data, info))
+    if stages.shape != (len(self.subgoal_names),) or stages.dtype != jnp.bool_:
+      raise ValueError(
+        f"{type(self).__name__}.subgoals: expected ({len(self.subgoal_names)},) bool for subgoal_names "
+        f"{self.subgoal_names}, got {stages.shape} {stages.dtype}"
+      )
+    return stages
 
   # ---- observation --------------------------------------------------------------------------
 

@@ -91,7 +91,21 @@ class HookCube(base.TabletopEnv):
     qpos = qpos.at[adr + 3 : adr + 7].set(rotations.yaw_quat(yaw))
     goal = jnp.array([GOAL_X - 0.05 + offset[0], cube[1], 0.0])
     data = data.replace(qpos=qpos, mocap_pos=data.mocap_pos.at[goal_mocap].set(goal))
-    return data, {"goal_pos": goal, "cube_y0": cube[1]}, jnp.ones(())
+    return data, {"goal_pos": goal, "cube_y0": cube[1], "cube_x0": cube[0]}, jnp.ones(())
+
+  subgoal_names = ("hook_behind_cube", "cube_pulled_2cm", "cube_halfway")
+
+  def subgoals(self, data, info):
+    """The pull's stages: the hook segment past the cube's centre (on the far side from the
+    robot), across it and below its top; the cube 2 cm closer than at reset; the cube at least
+    half way from its start to the success line (x < goal x + 5 cm)."""
+    cube = data.xpos[self._ids()[2]]
+    hook = data.geom_xpos[self.mj_model.geom("hook").id]  # centre of the hook capsule
+    behind = (
+      (hook[0] > cube[0]) & (jnp.abs(hook[1] - cube[1]) < HOOK_HALF + CUBE_HALF) & (hook[2] < 2 * CUBE_HALF)
+    )
+    line_x = info["goal_pos"][0] + 0.05
+    return jnp.stack([behind, info["cube_x0"] - cube[0] >= 0.02, cube[0] <= 0.5 * (info["cube_x0"] + line_x)])
 
   def success(self, data, info):
     cube = data.xpos[self._ids()[2]]

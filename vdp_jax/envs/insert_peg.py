@@ -104,6 +104,15 @@ class InsertPeg(base.TabletopEnv):
     centred = jnp.linalg.norm(peg[:2] - info["hole_pos"][:2]) < 0.005
     return centred & (peg[2] - PEG_HALF[2] < 0.015)
 
+  subgoal_names = ("peg_lifted", "peg_over_hole", "peg_inserted")
+
+  def subgoals(self, data, info):
+    """The peg's bottom 2 cm above the table; its axis within 1 cm of the hole's (at any
+    height); inserted (the success test)."""
+    peg = data.xpos[self._ids()[2]]
+    over = jnp.linalg.norm(peg[:2] - info["hole_pos"][:2]) < 0.01
+    return jnp.stack([peg[2] - PEG_HALF[2] > 0.02, over, self._inserted(data, info)])
+
   def success(self, data, info):
     return self._inserted(data, info)
 

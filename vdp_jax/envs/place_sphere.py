@@ -98,6 +98,15 @@ class PlaceSphere(base.TabletopEnv):
     rel = p[:2] - info["bin_pos"][:2]
     return jnp.all(jnp.abs(rel) < BIN_INNER - RADIUS + 0.002) & (p[2] < 0.03)
 
+  subgoal_names = ("sphere_lifted", "sphere_over_bin")
+
+  def subgoals(self, data, info):
+    """The sphere's lowest point 2 cm above the table; its centre inside the bin's inner square
+    (at any height: carried over the bin, before it is dropped in)."""
+    p = data.xpos[self._ids()[2]]
+    over = jnp.all(jnp.abs(p[:2] - info["bin_pos"][:2]) < BIN_INNER)
+    return jnp.stack([p[2] - RADIUS > 0.02, over])
+
   def success(self, data, info):
     return self._inside(data, info)
 

@@ -102,7 +102,17 @@ class PokeCube(base.TabletopEnv):
     qpos = qpos.at[self.finger_qadr].set(PEG_RADIUS)
     goal = jnp.concatenate([goal_xy, jnp.zeros(1)])
     data = data.replace(qpos=qpos, mocap_pos=data.mocap_pos.at[goal_mocap].set(goal))
-    return data, {"goal_pos": goal}, jnp.ones(())
+    return data, {"goal_pos": goal, "cube_xy0": cube_xy}, jnp.ones(())
+
+  subgoal_names = ("cube_pushed_2cm", "cube_halfway")
+
+  def subgoals(self, data, info):
+    """The push's progress: the cube 2 cm closer to the goal than at reset, then at most half
+    its initial distance from it (success: within SUCCESS_RADIUS)."""
+    goal_xy = info["goal_pos"][:2]
+    start = jnp.linalg.norm(info["cube_xy0"] - goal_xy)
+    now = jnp.linalg.norm(data.xpos[self._ids()[2]][:2] - goal_xy)
+    return jnp.stack([start - now >= 0.02, now <= 0.5 * start])
 
   def success(self, data, info):
     cube = data.xpos[self._ids()[2]]

@@ -93,6 +93,15 @@ class StackPyramid(base.TabletopEnv):
     c_ok = (jnp.linalg.norm(c[:2] - top[:2]) < 0.012) & (c[2] > 2.5 * HALF) & (c[2] < 3.5 * HALF)
     return b_ok, c_ok
 
+  subgoal_names = ("b_lifted", "b_placed", "c_lifted", "c_placed")
+
+  def subgoals(self, data, info):
+    """Cube B's bottom 2 cm above the table, B beside A (``_placed``), the same for C, and C on
+    top of both (success also needs the gripper open)."""
+    _, b, c = (data.xpos[i] for i in self._bodies())
+    b_ok, c_ok = self._placed(data)
+    return jnp.stack([b[2] - HALF > 0.02, b_ok, c[2] - HALF > 0.02, c_ok])
+
   def success(self, data, info):
     b_ok, c_ok = self._placed(data)
     open_ = jnp.all(data.qpos[self.finger_qadr] > HALF + 0.004)

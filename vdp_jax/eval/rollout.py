@@ -162,7 +162,8 @@ def make_evaluator(
   The observations carry ``depth`` when the policy's ``obs_keys`` name it (``needs_depth``).
 
   Results: success (B,) bool, first_success (B,) int (-1 if never), nan (B,) bool,
-  bad_action (B,) bool (policy produced non-finite actions), frames (steps, V, H, W, 3) uint8.
+  bad_action (B,) bool (policy produced non-finite actions), subgoals (B, K) bool (the env's
+  ``subgoal_names`` each episode ever reached), frames (steps, V, H, W, 3) uint8.
   """
   config.check()
   if not env.config.render:
@@ -196,6 +197,7 @@ def make_evaluator(
     carry0 = (
       state,
       history,
+      state.info["subgoals"],
       zeros_b,
       jnp.full(batch, -1, jnp.int32),
       zeros_b,
@@ -204,7 +206,7 @@ def make_evaluator(
     )
 
     def chunk(carry, k_chunk):
-      state, history, success, first, nan, bad, t = carry
+      state, history, reached, success, first, nan, bad, t = carry
       obs = policy_observation(env, history, text, depth=depth)
       if privileged:
         actions = policy.sample_actions(params, obs, k_chunk, env_state=state)
@@ -221,7 +223,7 @@ def make_evaluator(
       actions = jnp.where(finite[:, None, None], actions, 0.0).astype(jnp.float32)
 
       def act(inner, a):
-        state, history, success, first, nan, t = inner
+        state, history, reached, success, first, nan, t = inner
         nxt = vstep(state, a)
         # Finished episodes (success or blow-up) are frozen; the past stays the record.
         frozen = success | nan | (t >= env.episode_length)
@@ -231,24 +233,26 @@ def make_evaluator(
         now = nxt.info["success"] & ~frozen
         first = jnp.where(now & (first < 0), t, first)
         success = success | now
+        reached = reached | (nxt.info["subgoals"] & ~frozen[:, None])
         nan = nan | nxt.info["nan"]
         history = {k: jnp.concatenate([history[k][:, 1:], nxt.obs[k][:, None]], axis=1) for k in obs_keys}
-        return (nxt, history, success, first, nan, t + 1), nxt.obs[cam0][:video]
+        return (nxt, history, reached, success, first, nan, t + 1), nxt.obs[cam0][:video]
 
-      inner0 = (state, history, success, first, nan, t)
-      (state, history, success, first, nan, t), frames = jax.lax.scan(
+      inner0 = (state, history, reached, success, first, nan, t)
+      (state, history, reached, success, first, nan, t), frames = jax.lax.scan(
         act, inner0, jnp.swapaxes(actions[:, :execute], 0, 1)
       )
-      return (state, history, success, first, nan, bad, t), frames
+      return (state, history, reached, success, first, nan, bad, t), frames
 
     carry, frames = jax.lax.scan(chunk, carry0, jax.random.split(k_policy, num_chunks))
-    _, _, success, first, nan, bad, _ = carry
+    _, _, reached, success, first, nan, bad, _ = carry
     frames = frames.reshape((-1,) + frames.shape[2:])[: env.episode_length]
     return {
       "success": success,
       "first_success": first,
       "nan": nan,
       "bad_action": bad,
+      "subgoals": reached,
       "frames": frames,
       "initial_frame": state.obs[cam0][:video],
     }
@@ -282,6 +286,7 @@ def summarize(
   first = np.asarray(results["first_success"])
   nan = np.asarray(results["nan"])
   lengths = np.where(success, first + 1, env.episode_length)
+  reached = np.asarray(results["subgoals"], bool).reshape(len(success), len(env.subgoal_names))
   valid = ~nan
   wins, trials = int(success[valid].sum()), int(valid.sum())
   low, high = wilson_interval(wins, trials)
@@ -295,6 +300,11 @@ def summarize(
     "mean_length": float(lengths[valid].mean()) if trials else float("nan"),
     "lengths": lengths.tolist(),
     "success": success.tolist(),
+    # Fraction of the valid episodes that ever reached each intermediate stage (env.subgoals).
+    "subgoal_rates": {
+      name: float(reached[valid, k].mean()) if trials else float("nan")
+      for k, name in enumerate(env.subgoal_names)
+    },
     "horizon": config.horizon,
     "execute": config.execute,
     "seed": config.seed,

@@ -602,8 +602,8 @@ def format_markdown(
 
 def format_subgoals(summary: Mapping[str, Any], methods: Sequence[Method], tasks: Sequence[str]) -> list[str]:
   """Markdown lines of one table per task whose runs report intermediate stages (the envs'
-  ``subgoal_names``): % of episodes that ever reached each stage, mean over finished seeds, and
-  the success rate beside them. Where every method scores 0 this is what tells them apart."""
+  ``subgoal_names``): % of episodes that ever reached each stage, mean over the finished seeds
+  whose reports have them, and the success rate beside them. Where every method scores 0 this is what tells them apart."""
   lines: list[str] = []
   for task in tasks:
     stages = list(

@@ -39,6 +39,7 @@ unfinished training from its last checkpoint, and retries failures):
     compare.md, compare.json               the table and every run, rewritten after each run, so
                                            nothing finished is lost in a crash
     compare.png                            the bar plot, drawn at the end (and by --summary_only)
+    compare_stages.png                     the intermediate stages per task (where reports have them)
                                            (--summary_name=NAME writes NAME.md/.json/.png instead,
                                            so calls for different tasks or seeds sharing a workdir
                                            keep their own tables)
@@ -605,12 +606,7 @@ def format_subgoals(summary: Mapping[str, Any], methods: Sequence[Method], tasks
   ``subgoal_names``): % of episodes that ever reached each stage, mean over the finished seeds
   whose reports have them, and the success rate beside them. Where every method scores 0 this is what tells them apart."""
   lines: list[str] = []
-  for task in tasks:
-    stages = list(
-      dict.fromkeys(s for m in methods for s in summary["cells"][m.name][task].get("subgoals", {}))
-    )
-    if not stages:
-      continue
+  for task, stages in _stage_lists(summary, methods, tasks).items():
     if not lines:
       lines += [
         "",
@@ -686,16 +682,91 @@ def plot_figure(summary: Mapping[str, Any], methods: Sequence[Method], tasks: Se
   return fig
 
 
+def _stage_lists(summary: Mapping[str, Any], methods: Sequence[Method], tasks: Sequence[str]) -> dict:
+  """Task -> its stage names in first-seen order, for the tasks whose reports have stages."""
+  found = {}
+  for task in tasks:
+    stages = list(
+      dict.fromkeys(s for m in methods for s in summary["cells"][m.name][task].get("subgoals", {}))
+    )
+    if stages:
+      found[task] = stages
+  return found
+
+
+def stage_figure(summary: Mapping[str, Any], methods: Sequence[Method], tasks: Sequence[str]):
+  """One panel per task with stages: the stages in task order and then success on the x axis,
+  one bar per method (the `format_subgoals` numbers), so the stage where a method falls behind
+  is seen at a glance. A method without a finished seed on a task has no bars there. Returns the
+  matplotlib figure (Agg backend), or None when no task reports stages."""
+  stage_lists = _stage_lists(summary, methods, tasks)
+  if not stage_lists:
+    return None
+  import matplotlib  # pylint: disable=import-outside-toplevel
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  from matplotlib.patches import Patch  # pylint: disable=import-outside-toplevel
+
+  width = 0.8 / max(1, len(methods))
+  # At most three panels a row: five tasks in one row are too wide to read.
+  ncols = min(3, len(stage_lists))
+  nrows = -(-len(stage_lists) // ncols)
+  fig, axes = plt.subplots(nrows, ncols, figsize=(4.4 * ncols, 3.3 * nrows + 0.4), squeeze=False)
+  panels = list(axes.flat)
+  for ax in panels[len(stage_lists) :]:
+    ax.remove()
+  for ax, (task, stages) in zip(panels, stage_lists.items()):
+    for i, method in enumerate(methods):
+      cell = summary["cells"][method.name][task]
+      if cell["mean"] is None:
+        continue
+      values = [cell["subgoals"].get(s) for s in stages] + [cell["mean"]]
+      shown = [j for j, v in enumerate(values) if v is not None]
+      bars = ax.bar(
+        [j + (i - (len(methods) - 1) / 2) * width for j in shown],
+        [100 * values[j] for j in shown],
+        width,
+        color=f"C{i % 10}",
+      )
+      ax.bar_label(bars, fmt="%.0f", fontsize=6, padding=1)
+    # Stage names are snake_case predicates (the envs' subgoal_names); break them for the axis.
+    ax.set_xticks(range(len(stages) + 1), [s.replace("_", "\n") for s in stages] + ["success"], fontsize=7)
+    ax.set_title(task_label(task), fontsize=9)
+    ax.set_ylim(0, 105)
+  for row in axes:
+    row[0].set_ylabel("episodes reaching it (%)", fontsize=8)
+  handles = [Patch(color=f"C{i % 10}", label=m.label) for i, m in enumerate(methods)]
+  panels[0].legend(handles=handles, fontsize=7, loc="upper right")  # success, the last group, is the lowest
+  fig.suptitle("Intermediate stages, mean over seeds", fontsize=10)
+  fig.tight_layout()
+  return fig
+
+
+def _save(fig, path: str) -> None:
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  fig.savefig(path, dpi=120)
+  plt.close(fig)
+
+
+def write_stage_plot(
+  summary: Mapping[str, Any], methods: Sequence[Method], tasks: Sequence[str], path: str
+) -> bool:
+  """`stage_figure` as a PNG at `path`; False (nothing written) when no task reports stages."""
+  fig = stage_figure(summary, methods, tasks)
+  if fig is None:
+    return False
+  _save(fig, path)
+  return True
+
+
 def write_plot(
   summary: Mapping[str, Any], methods: Sequence[Method], tasks: Sequence[str], path: str
 ) -> None:
   """`plot_figure` as a PNG at `path`."""
-  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
-
-  fig = plot_figure(summary, methods, tasks)
-  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  fig.savefig(path, dpi=120)
-  plt.close(fig)
+  _save(plot_figure(summary, methods, tasks), path)
 
 
 def write_outputs(
@@ -708,7 +779,8 @@ def write_outputs(
   plot: bool = True,
   name: str = "compare",
 ) -> str:
-  """<name>.md, <name>.json and (if `plot`) <name>.png under `workdir`; returns the Markdown."""
+  """<name>.md, <name>.json and (if `plot`) <name>.png, plus <name>_stages.png where the reports have task
+  stages, under `workdir`; returns the Markdown."""
   names = [m.name for m in methods]
   summary = aggregate(records, names, tasks)
   episodes = [r["episodes"] for r in records if r["status"] == "done" and r.get("episodes")]
@@ -718,6 +790,7 @@ def write_outputs(
     f.write(table)
   if plot:
     write_plot(summary, methods, tasks, os.path.join(workdir, f"{name}.png"))
+    write_stage_plot(summary, methods, tasks, os.path.join(workdir, f"{name}_stages.png"))
   _write_json(
     os.path.join(workdir, f"{name}.json"),
     {

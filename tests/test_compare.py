@@ -358,7 +358,37 @@ def test_stage_tables_average_the_seeds_subgoal_rates_by_hand(tmp_path, capsys):
   )
   assert compare.main([f"--workdir={tmp_path}", "--summary_only"]) == 0
   assert "| VolumeDP | 25.0 | 0.0 |\n" in (tmp_path / "compare.md").read_text()
+  assert (tmp_path / "compare_stages.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
   capsys.readouterr()
+
+
+def test_stage_plot_draws_the_stage_table_numbers():
+  import matplotlib.pyplot as plt
+
+  records = [
+    {
+      **_rec("volumedp", "insert_peg", 0, rate=0.1),
+      "subgoal_rates": {"peg_lifted": 0.5, "peg_over_hole": 0.25},
+    },
+    {**_rec("bc", "insert_peg", 0, rate=0.0), "subgoal_rates": {"peg_lifted": 0.2}},  # no peg_over_hole
+    _rec("bc", "hook_cube", 0, rate=0.5),  # no stages: no panel
+    {**_rec("volumedp", "poke_cube", 0, rate=0.4), "subgoal_rates": {"cube_pushed_2cm": 0.75}},
+    _rec("bc", "poke_cube", 0, status="pending"),  # no finished seed: no bars
+  ]
+  methods = [Method("bc", {"model.method": "bc"}), Method("volumedp", {"model.method": "volumedp"})]
+  tasks = ["poke_cube", "hook_cube", "insert_peg"]
+  summary = compare.aggregate(records, [m.name for m in methods], tasks)
+  fig = compare.stage_figure(summary, methods, tasks)
+  poke, peg = fig.axes
+  assert len(fig.axes) == 2  # Poke Cube and Insert Peg; Hook Cube reports no stages
+  heights = {ax: sorted(round(p.get_height(), 6) for p in ax.patches) for ax in (poke, peg)}
+  assert heights[poke] == [40.0, 75.0]  # volumedp: stage, success; bc pending
+  assert heights[peg] == [0.0, 10.0, 20.0, 25.0, 50.0]  # bc: lifted, success; volumedp: all three
+  assert [t.get_text() for t in peg.get_xticklabels()] == ["peg\nlifted", "peg\nover\nhole", "success"]
+  plt.close(fig)
+  assert (
+    compare.stage_figure(compare.aggregate(RECORDS, [m.name for m in METHODS], TASKS), METHODS, TASKS) is None
+  )
 
 
 def test_plot_is_written(tmp_path):

@@ -103,6 +103,26 @@ def test_expert_passes_every_subgoal_and_none_hold_at_reset(run):
   assert (first_stage <= first_success[:, None]).all(), f"{env.name}: {first_stage} vs {first_success}"
 
 
+def test_focus_points_are_the_named_bodies(run):
+  """env.focus_points (the token-focus diagnostic's points): the TCP first, then each name's
+  MuJoCo body (a mocap body's commanded position) or, failing a body, geom, looked up by name."""
+  env, data, info = run.env, run.state0.pipeline_state, run.state0.info
+  points = np.asarray(jax.vmap(env.focus_points)(data, info))
+  names = env.focus_point_names
+  assert names[0] == "tcp" and len(names) >= 3 and points.shape == (BATCH, len(names), 3)
+  np.testing.assert_allclose(points[:, 0], np.asarray(run.state0.obs["state"][:, :3]), atol=1e-6)
+  model = env.mj_model
+  for p, name in enumerate(names[1:], start=1):
+    try:
+      body = model.body(name).id
+    except KeyError:
+      expected = np.asarray(data.geom_xpos[:, model.geom(name).id])
+    else:
+      mocap = int(model.body_mocapid[body])
+      expected = np.asarray(data.mocap_pos[:, mocap] if mocap >= 0 else data.xpos[:, body])
+    np.testing.assert_allclose(points[:, p], expected, atol=1e-6, err_msg=f"{env.name}: {name}")
+
+
 def test_state_axis_angle_matches_hand_quaternion(run):
   data = run.state0.pipeline_state
   quat = np.asarray(data.xquat[:, run.env.hand_body], np.float64)

@@ -185,8 +185,21 @@ def test_evaluate_serves_a_checkpoint_beside_the_random_baseline(tmp_path, capsy
     )
     assert (out / f"poke_cube_{name}.gif").stat().st_size > 0
   assert (out / "summary.png").stat().st_size > 0
+  # --token_focus on the same checkpoint: the real policy's token weights on expert states.
+  assert evaluate.main(args + ["--token_focus", "--name=tiny", "--out", str(out)]) == 0
+  assert "token weight within 8 cm" in capsys.readouterr().out
+  focus = json.loads((out / "poke_cube_tiny_token_focus.json").read_text())
+  assert list(focus["points"]) == ["tcp", "cube", "goal"] and focus["steps"] == [0, 1, 3, 4]
+  for point in focus["points"].values():
+    assert 0 <= point["mass"] <= 1 and 0 < point["uniform"] < 1 and len(point["per_step"]["mass"]) == 4
   with pytest.raises(FileNotFoundError, match="no such directory"):
     evaluate.main(["--checkpoint", str(tmp_path / "missing")])
+
+
+def test_evaluate_token_focus_needs_a_checkpoint(capsys):
+  with pytest.raises(SystemExit) as exit_info:
+    evaluate.main(["--token_focus"])
+  assert exit_info.value.code == 2 and "--token_focus measures a trained policy" in capsys.readouterr().err
 
 
 def test_evaluate_name_needs_a_checkpoint(capsys):

@@ -61,8 +61,8 @@ def instruction_embedding(config, env: envs.TabletopEnv) -> np.ndarray:
 
 
 def load_checkpoint_policy(directory: str, args: argparse.Namespace):
-  """(env, policy with fixed sampler, params, text embedding, EvalConfig, method name) from a
-  checkpoint dir; the method name is the saved config.model.method."""
+  """(env, policy with fixed sampler, params, text embedding, EvalConfig, method name, saved train
+  config) from a checkpoint dir; the method name is the saved config.model.method."""
   from vdp_jax import checkpoint  # pylint: disable=import-outside-toplevel
 
   if not os.path.isdir(directory):
@@ -94,7 +94,8 @@ def load_checkpoint_policy(directory: str, args: argparse.Namespace):
   sampler = rollout.FixedSampler(
     policy, args.num_inference_steps or config.eval.num_inference_steps, args.sampler or config.eval.sampler
   )
-  return env, sampler, params, instruction_embedding(config, env), eval_config, str(config.model.method)
+  text = instruction_embedding(config, env)
+  return env, sampler, params, text, eval_config, str(config.model.method), config
 
 
 def run_policies(env, named_policies, config: rollout.EvalConfig, text, out_dir: str | None):
@@ -115,6 +116,30 @@ def run_policies(env, named_policies, config: rollout.EvalConfig, text, out_dir:
   if out_dir:
     artifacts.write_plot(reports, os.path.join(out_dir, "summary.png"))
   return reports
+
+
+def run_token_focus(
+  env, policy, params, text, config: rollout.EvalConfig, train_config, args, name: str
+) -> int:
+  """--token_focus: prints the table of ``vdp_jax.eval.token_focus`` and writes
+  ``<out>/<task>_<name>_token_focus.json``; 0."""
+  import jax  # pylint: disable=import-outside-toplevel
+
+  from vdp_jax.eval import token_focus  # pylint: disable=import-outside-toplevel
+
+  steps = token_focus.default_steps(env.episode_length)
+  run = token_focus.make_token_focus(
+    env, policy, train_config.model.volume.bounds, config.num_frames, steps, args.focus_radius
+  )
+  keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_episodes)
+  report = token_focus.summarize(
+    env, run(params, jnp.asarray(text, jnp.float32), keys), steps, args.focus_radius
+  )
+  print(token_focus.format_report(report, name))
+  if args.out:
+    os.makedirs(args.out, exist_ok=True)
+    artifacts.write_report(report, os.path.join(args.out, f"{env.name}_{name}_token_focus.json"))
+  return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -144,6 +169,13 @@ def main(argv: list[str] | None = None) -> int:
   )
   parser.add_argument("--out", default=None, help="directory for reports, GIFs and the plot")
   parser.add_argument(
+    "--token_focus",
+    action="store_true",
+    help="instead of rollouts: token-weight mass near the task's objects on expert states "
+    "(vdp_jax.eval.token_focus; needs --checkpoint of a VolumeDP policy)",
+  )
+  parser.add_argument("--focus_radius", type=float, default=0.08, help="--token_focus ball radius, metres")
+  parser.add_argument(
     "--require_better_than", default=None, help="exit 1 unless the policy beats this baseline's success rate"
   )
   args = parser.parse_args(argv)
@@ -151,14 +183,20 @@ def main(argv: list[str] | None = None) -> int:
   for b in baselines + ([args.require_better_than] if args.require_better_than else []):
     if b not in ("expert", "random"):
       raise SystemExit(f"--baselines / --require_better_than: expected expert or random, got {b!r}")
+  if args.token_focus and not args.checkpoint:
+    parser.error("--token_focus measures a trained policy's token weights: pass --checkpoint")
   if args.name and not args.checkpoint:
     parser.error("--name names a --checkpoint policy; without --checkpoint the name comes from --policy")
   if args.require_better_than and args.require_better_than not in baselines:
     baselines.append(args.require_better_than)
 
   if args.checkpoint:
-    env, policy, params, text, config, method = load_checkpoint_policy(args.checkpoint, args)
+    env, policy, params, text, config, method, train_config = load_checkpoint_policy(args.checkpoint, args)
     named = [(args.name or method, policy, params)]
+    if args.token_focus:
+      return run_token_focus(
+        env, policy.policy, params, text, config, train_config, args, args.name or method
+      )
   else:
     config = rollout.EvalConfig(
       num_episodes=args.episodes,

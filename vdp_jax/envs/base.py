@@ -208,6 +208,20 @@ class TabletopEnv(brax_base.Env, abc.ABC):
     del data, info
     return jnp.zeros((0,), bool)
 
+  # Named world points the policy should attend to (``focus_points``), the TCP first.
+  focus_point_names: tuple[str, ...] = ("tcp",)
+
+  def focus_points(self, data: mjx.Data, info: dict[str, Any]) -> jax.Array:
+    """(P, 3) world positions of ``focus_point_names`` on the current state: the TCP and the
+    task's objects and targets. The token-focus diagnostic (``vdp_jax.eval.token_focus``)
+    measures how much spatial-token weight lies near each; not in the paper. Default: the TCP."""
+    del info
+    return data.site_xpos[self.eef_site][None]
+
+  def _tcp_and(self, data: mjx.Data, *points: jax.Array) -> jax.Array:
+    """(1 + len(points), 3): the TCP position followed by `points` (each (3,))."""
+    return jnp.stack([data.site_xpos[self.eef_site], *(jnp.asarray(p, jnp.float32) for p in points)])
+
   def init_tcp(self, rng: jax.Array) -> jax.Array:
     """Initial TCP position (3,) of an episode; tasks may widen it."""
     return jnp.asarray(self.home(), jnp.float32)

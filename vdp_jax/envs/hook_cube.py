@@ -93,6 +93,14 @@ class HookCube(base.TabletopEnv):
     data = data.replace(qpos=qpos, mocap_pos=data.mocap_pos.at[goal_mocap].set(goal))
     return data, {"goal_pos": goal, "cube_y0": cube[1], "cube_x0": cube[0]}, jnp.ones(())
 
+  focus_point_names = ("tcp", "hook", "cube", "goal")
+
+  def focus_points(self, data, info):
+    """The TCP, the hook segment's centre (the tool's working end, 0.2 m ahead of the TCP), the
+    cube and the goal square."""
+    hook = data.geom_xpos[self.mj_model.geom("hook").id]
+    return self._tcp_and(data, hook, data.xpos[self._ids()[2]], info["goal_pos"])
+
   subgoal_names = ("hook_behind_cube", "cube_pulled_2cm", "cube_halfway")
 
   def subgoals(self, data, info):

@@ -104,6 +104,11 @@ class InsertPeg(base.TabletopEnv):
     centred = jnp.linalg.norm(peg[:2] - info["hole_pos"][:2]) < 0.005
     return centred & (peg[2] - PEG_HALF[2] < 0.015)
 
+  focus_point_names = ("tcp", "peg", "hole")
+
+  def focus_points(self, data, info):
+    return self._tcp_and(data, data.xpos[self._ids()[2]], info["hole_pos"])
+
   subgoal_names = ("peg_lifted", "peg_over_hole", "peg_inserted")
 
   def subgoals(self, data, info):

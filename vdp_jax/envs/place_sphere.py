@@ -98,6 +98,11 @@ class PlaceSphere(base.TabletopEnv):
     rel = p[:2] - info["bin_pos"][:2]
     return jnp.all(jnp.abs(rel) < BIN_INNER - RADIUS + 0.002) & (p[2] < 0.03)
 
+  focus_point_names = ("tcp", "sphere", "bin")
+
+  def focus_points(self, data, info):
+    return self._tcp_and(data, data.xpos[self._ids()[2]], info["bin_pos"])
+
   subgoal_names = ("sphere_lifted", "sphere_over_bin")
 
   def subgoals(self, data, info):

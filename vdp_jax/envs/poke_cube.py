@@ -104,6 +104,11 @@ class PokeCube(base.TabletopEnv):
     data = data.replace(qpos=qpos, mocap_pos=data.mocap_pos.at[goal_mocap].set(goal))
     return data, {"goal_pos": goal, "cube_xy0": cube_xy}, jnp.ones(())
 
+  focus_point_names = ("tcp", "cube", "goal")
+
+  def focus_points(self, data, info):
+    return self._tcp_and(data, data.xpos[self._ids()[2]], info["goal_pos"])
+
   subgoal_names = ("cube_pushed_2cm", "cube_halfway")
 
   def subgoals(self, data, info):

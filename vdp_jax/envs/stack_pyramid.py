@@ -93,6 +93,11 @@ class StackPyramid(base.TabletopEnv):
     c_ok = (jnp.linalg.norm(c[:2] - top[:2]) < 0.012) & (c[2] > 2.5 * HALF) & (c[2] < 3.5 * HALF)
     return b_ok, c_ok
 
+  focus_point_names = ("tcp", "cube_a", "cube_b", "cube_c")
+
+  def focus_points(self, data, info):
+    return self._tcp_and(data, *(data.xpos[i] for i in self._bodies()))
+
   subgoal_names = ("b_lifted", "b_placed", "c_lifted", "c_placed")
 
   def subgoals(self, data, info):

@@ -16,6 +16,10 @@ lengths, the fraction of episodes that reached each of the task's intermediate s
 ``subgoal_rates``), ``<task>_<policy>.gif`` (a few rollouts) and ``summary.png`` (all policies). Exit
 status 2 if any episode had non-finite physics (reported as an error, not counted as a
 failure); 1 if ``--require_better_than=<baseline>`` and the policy's success rate is not above it.
+
+``--token_focus`` (with ``--checkpoint`` of a VolumeDP policy) runs no rollout: it prints where the
+spatial tokens look on the scripted expert's states (``vdp_jax.eval.token_focus``) and writes
+``<out>/<task>_<name>_token_focus.json``.
 """
 
 from __future__ import annotations

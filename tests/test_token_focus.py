@@ -27,6 +27,9 @@ def test_mass_near_by_hand():
   out = token_focus.mass_near(weights, centers, jnp.array([[[1.0, 0.5, 0.5]]]), radius=0.55)
   np.testing.assert_allclose(out["mass"], [[(1.0 + 0.1 + 0.3) / 2]], rtol=1e-6)
   np.testing.assert_allclose(out["uniform"], [[0.5]])
+  # exp(entropy): 1 voxel for a one-hot token, 4 for a uniform one, 2 for two halves.
+  halves = jnp.array([[[0.5, 0.5, 0.0, 0.0], [0.25] * 4], [[1.0, 0.0, 0.0, 0.0]] * 2]).reshape(2, 2, 2, 2, 1)
+  np.testing.assert_allclose(token_focus.effective_voxels(halves), [(2 + 4) / 2, 1.0], rtol=1e-6)
   with pytest.raises(ValueError, match=r"expected points \(B=1, P, 3\)"):
     token_focus.mass_near(weights, centers, jnp.zeros((2, 1, 3)), 0.1)
 
@@ -89,12 +92,16 @@ def test_expert_states_through_a_stand_in_policy():
         np.testing.assert_allclose(out["mass"][s, b, p], 0.5 * one_hot_near + 0.5 * uniform, rtol=1e-5)
   # A 7 x 7 x 4.2 cm voxel's centre is within 8 cm of any point inside it: token 0 is at the TCP.
   assert (out["peaked"][:, :, 0] >= 0.5).all()
+  # One one-hot token (1 voxel) and one uniform token (all 1000).
+  np.testing.assert_allclose(out["effective_voxels"], np.full((3, 3), (1 + 1000) / 2), rtol=1e-4)
+  assert int(out["num_voxels"]) == 1000
   report = token_focus.summarize(env, out, steps, radius)
   assert list(report["points"]) == ["tcp", "cube", "goal"] and report["episodes"] == 3
   tcp = report["points"]["tcp"]
   assert tcp["mass"] == pytest.approx(float(np.mean(out["mass"][:, :, 0])))
   assert tcp["ratio"] == pytest.approx(tcp["mass"] / tcp["uniform"]) and tcp["ratio"] > 10
-  assert "tcp" in token_focus.format_report(report, "stand_in")
+  assert report["effective_voxels"] == pytest.approx(500.5, rel=1e-4) and report["num_voxels"] == 1000
+  assert "500.5 of 1000 voxels" in token_focus.format_report(report, "stand_in")
 
 
 def test_bad_policies_and_steps_are_named():

@@ -10,7 +10,9 @@ each of the env's ``focus_point_names`` (the TCP, the objects, the targets):
 * ``peaked``: the fraction of tokens whose highest-weight voxel lies within ``radius``;
 * ``uniform``: the share of voxels within ``radius`` (``mass`` for uniform weights), the chance level.
 
-``mass / uniform`` is how many times more weight lies near the point than chance. The auxiliary
+``mass / uniform`` is how many times more weight lies near the point than chance. Apart from the
+points, ``effective_voxels`` (``effective_voxels``: exp of each token's entropy, averaged over
+tokens) says how many voxels a token spreads over: 1 for a one-hot token, X*Y*Z for a uniform one. The auxiliary
 supervision (``tokens.aux_bce_loss``) rewards weight near the TCP and the gripper-change
 points only, so on tasks whose tool never changes grip (Poke Cube, Hook Cube) it can pull the
 tokens to the TCP and away from the objects; this is how to see whether it does.
@@ -20,6 +22,7 @@ tokens to the TCP and away from the objects; this is how to see whether it does.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, Sequence
 
 import jax
@@ -62,6 +65,13 @@ def mass_near(
   return {"mass": mass, "peaked": peaked, "uniform": jnp.mean(near, axis=1)}
 
 
+def effective_voxels(weights: jax.Array) -> jax.Array:
+  """(B, N, X, Y, Z) token weights -> (B,) the mean over tokens of exp(-sum_v W log W)."""
+  flat = weights.reshape(weights.shape[0], weights.shape[1], -1).astype(jnp.float32)
+  entropy = -jnp.sum(jnp.where(flat > 0, flat * jnp.log(jnp.where(flat > 0, flat, 1.0)), 0.0), axis=-1)
+  return jnp.mean(jnp.exp(entropy), axis=-1)
+
+
 def make_token_focus(
   env: envs.TabletopEnv,
   policy: Any,
@@ -71,7 +81,8 @@ def make_token_focus(
   radius: float,
 ) -> Callable[[Any, jax.Array, jax.Array], dict[str, jax.Array]]:
   """Jitted ``(params, language_embedding (D,), keys (B, 2)) -> {"mass", "peaked", "uniform": (S, B, P),
-  "points": (S, B, P, 3)}`` (the focus points' world positions at each step).
+  "points": (S, B, P, 3) (the focus points' world positions at each step), "effective_voxels": (S, B),
+  "num_voxels": () X*Y*Z}``.
 
   Rolls out the env's scripted expert from the reset of each key, and at each control step t in
   `steps` (S of them) feeds the policy the observation history it would have seen there (the
@@ -115,8 +126,15 @@ def make_token_focus(
           "image-representation ablation has no volume to measure"
         )
       centers = jnp.asarray(geometry.voxel_centers(bounds, weights.shape[2:]))
-      out.append({**mass_near(weights, centers, points[t], radius), "points": points[t]})
-    return {k: jnp.stack([o[k] for o in out]) for k in out[0]}
+      out.append(
+        {
+          **mass_near(weights, centers, points[t], radius),
+          "points": points[t],
+          "effective_voxels": effective_voxels(weights),
+        }
+      )
+    num_voxels = jnp.asarray(math.prod(weights.shape[2:]), jnp.int32)  # the same for every step
+    return {**{k: jnp.stack([o[k] for o in out]) for k in out[0]}, "num_voxels": num_voxels}
 
   return jax.jit(run)
 
@@ -134,6 +152,8 @@ def summarize(env: envs.TabletopEnv, results: dict[str, Any], steps: Sequence[in
     "radius": float(radius),
     "steps": [int(t) for t in steps],
     "episodes": int(arrays["mass"].shape[1]),
+    "effective_voxels": float(np.mean(jax.device_get(results["effective_voxels"]))),
+    "num_voxels": int(results["num_voxels"]),
     "points": {},
   }
   for p, name in enumerate(env.focus_point_names):
@@ -148,7 +168,8 @@ def format_report(report: dict[str, Any], name: str) -> str:
   """The report as a small text table (one row per focus point)."""
   lines = [
     f"{report['task']} / {name}: token weight within {100 * report['radius']:.0f} cm, expert states at "
-    f"steps {report['steps']}, {report['episodes']} episodes",
+    f"steps {report['steps']}, {report['episodes']} episodes; a token spreads over "
+    f"{report['effective_voxels']:.1f} of {report['num_voxels']} voxels (exp entropy)",
     f"  {'point':<10} {'mass %':>8} {'chance %':>9} {'x chance':>9} {'peaked %':>9}",
   ]
   for point, e in report["points"].items():

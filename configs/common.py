@@ -59,6 +59,10 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
   c.tokens.logit_kernel = 3
   c.tokens.aux_weight = 0.1  # weight of the auxiliary BCE on the token weights (Sec. III-B)
   c.tokens.aux_radius = 0.04  # metres around the eef / gripper-change points marked positive
+  # Not in the paper: (x, y, z) metres in the end-effector frame of a rigidly held tool's working
+  # end, marked positive too (tokens.tool_point); () marks the eef and gripper changes only.
+  # Hook Cube's hook segment is at (0.2, 0.04, 0.0), Poke Cube's peg tip at (0.119, 0.0, 0.0).
+  c.tokens.aux_tool_offset = ()
 
   c.decoder = ml_collections.ConfigDict()
   c.decoder.width = 512

@@ -187,3 +187,33 @@ def test_bfloat16_compute_tracks_float32_loss_and_gradients(tiny):
   cosine = flat16 @ flat32 / (np.linalg.norm(flat16) * np.linalg.norm(flat32))
   assert cosine > 0.995, cosine  # measured 0.9996
   np.testing.assert_allclose(np.linalg.norm(flat16), np.linalg.norm(flat32), rtol=0.02)  # measured 0.996
+
+
+def test_aux_tool_offset_marks_the_tool_end_too():
+  """tokens.aux_tool_offset (our extension): the aux mask is the union of the balls around the
+  eef and around eef + offset (axis-angle 0 here, so the offset is a world offset), by a count."""
+  c = model_config("tiny")
+  policy = VolumeDPPolicy(c)
+  batch = dict(policy.fake_batch(batch_size=1))
+  batch.pop("aux_points", None), batch.pop("aux_points_valid", None)
+  lo, hi = np.asarray(c.volume.bounds, np.float64)
+  eef = lo + 0.3 * (hi - lo)
+  state = np.zeros(batch["state"].shape, np.float32)
+  state[..., :3] = eef
+  batch["state"] = jnp.asarray(state)
+  grid = tuple(c.volume.grid_shape)
+  weights = jnp.full((1, c.tokens.num_tokens) + grid, 1.0 / np.prod(grid))
+  offset = tuple(float(x) for x in 0.4 * (hi - lo))
+  centers = np.asarray(policy.voxel_centers, np.float64).reshape(-1, 3)
+  radius = 1.5 * float(np.max((hi - lo) / np.array(grid)))
+  with c.unlocked():
+    c.tokens.aux_radius = radius
+  near_eef = np.linalg.norm(centers - eef, axis=-1) <= radius
+  near_tool = np.linalg.norm(centers - (eef + np.array(offset)), axis=-1) <= radius
+  _, plain = VolumeDPPolicy(c)._aux_loss(batch, weights)
+  with c.unlocked():
+    c.tokens.aux_tool_offset = offset
+  _, tool = VolumeDPPolicy(c)._aux_loss(batch, weights)
+  assert near_tool.any() and not (near_eef & near_tool).any()
+  np.testing.assert_allclose(float(plain["aux_mask_fraction"]), near_eef.mean(), rtol=1e-6)
+  np.testing.assert_allclose(float(tool["aux_mask_fraction"]), (near_eef | near_tool).mean(), rtol=1e-6)

@@ -295,3 +295,47 @@ def test_aux_bce_loss_decreases_when_mass_moves_into_mask():
   # And a gradient step on the logits lowers it too.
   grad = jax.jit(jax.grad(loss_from_logits))(logits, mask)
   assert float(loss(logits - 0.5 * np.asarray(grad), mask)) < before
+
+
+# ----------------------------------------------------------------------------- tool point (our extension)
+def test_tool_point_rotates_the_offset_into_the_world():
+  # By hand: a quarter turn about z takes hand x to world y; angle 0 leaves the offset as it is.
+  states = np.zeros((3, 8), np.float32)
+  states[:, :3] = [[0.1, 0.2, 0.3], [0.0, 0.0, 0.0], [0.5, 0.0, 0.1]]
+  states[0, 3:6] = [0.0, 0.0, math.pi / 2]
+  states[2, 3:6] = [math.pi, 0.0, 0.0]  # half turn about x: y -> -y, z -> -z
+  out = np.asarray(tokens_lib.tool_point(jnp.asarray(states), (0.2, 0.04, 0.01)))
+  np.testing.assert_allclose(out[0], [0.1 - 0.04, 0.2 + 0.2, 0.3 + 0.01], atol=1e-6)
+  np.testing.assert_allclose(out[1], [0.2, 0.04, 0.01], atol=1e-7)
+  np.testing.assert_allclose(out[2], [0.7, -0.04, 0.09], atol=1e-6)
+  # Random rotations against the matrix exponential of the skew matrix (float64 series).
+  rng = np.random.default_rng(0)
+  states = np.concatenate([rng.normal(size=(5, 3)), rng.normal(size=(5, 3)) * 1.5, np.zeros((5, 2))], -1)
+  offset = np.array([0.12, -0.03, 0.05])
+  out = np.asarray(tokens_lib.tool_point(jnp.asarray(states, jnp.float32), offset), np.float64)
+  for b in range(5):
+    x, y, z = states[b, 3:6]
+    skew = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+    rot, term = np.eye(3), np.eye(3)
+    for k in range(1, 40):
+      term = term @ skew / k
+      rot = rot + term
+    np.testing.assert_allclose(out[b], states[b, :3] + rot @ offset, atol=1e-5)
+  with pytest.raises(ValueError, match="expected \\(x, y, z\\) metres"):
+    tokens_lib.tool_point(jnp.zeros((1, 8)), (0.1, 0.0))
+
+
+def test_with_tool_point_appends_one_valid_point():
+  states = jnp.zeros((2, 8)).at[:, :3].set(jnp.array([[0.1, 0.0, 0.0], [0.2, 0.0, 0.0]]))
+  points, valid = tokens_lib.with_tool_point(states, (0.1, 0.0, 0.0), None, None)
+  np.testing.assert_allclose(points, [[[0.2, 0.0, 0.0]], [[0.3, 0.0, 0.0]]], atol=1e-7)
+  assert valid.shape == (2, 1) and bool(valid.all())
+  events = jnp.ones((2, 3, 3))
+  points, valid = tokens_lib.with_tool_point(
+    states, (0.1, 0.0, 0.0), events, jnp.array([[1, 0, 0], [1, 1, 0]], bool)
+  )
+  assert points.shape == (2, 4, 3) and valid.tolist() == [
+    [True, False, False, True],
+    [True, True, False, True],
+  ]
+  np.testing.assert_allclose(points[:, :3], 1.0)

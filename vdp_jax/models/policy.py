@@ -541,6 +541,10 @@ class VolumeDPPolicy:
     if c.tokens.aux_weight == 0:
       return jnp.zeros((), jnp.float32), {}
     eef = batch["state"][:, -1, :3].astype(jnp.float32)
+    points, valid = batch.get("aux_points"), batch.get("aux_points_valid")
+    tool_offset = tuple(c.tokens.get("aux_tool_offset", ()))
+    if tool_offset:  # our extension: a rigidly held tool's working end is marked too
+      points, valid = tokens_lib.with_tool_point(batch["state"][:, -1], tool_offset, points, valid)
     if self.ablation.representation == "image":
       b, t, n, h, w = batch["images"].shape[:5]
       feature_hw = tuple(weights.shape[-2:])
@@ -549,8 +553,8 @@ class VolumeDPPolicy:
       )
       mask = tokens_lib.proprio_mask_image(
         eef,
-        batch.get("aux_points"),
-        batch.get("aux_points_valid"),
+        points,
+        valid,
         intrinsics,
         jnp.asarray(batch["extrinsics"], jnp.float32).reshape(b, t * n, 4, 4),
         feature_hw,
@@ -560,8 +564,8 @@ class VolumeDPPolicy:
       mask = tokens_lib.proprio_mask(
         self.voxel_centers,
         eef,
-        batch.get("aux_points"),
-        batch.get("aux_points_valid"),
+        points,
+        valid,
         radius=c.tokens.aux_radius,
       )  # (B, X, Y, Z)
     aux = tokens_lib.aux_bce_loss(weights.astype(jnp.float32), mask)

@@ -499,6 +499,52 @@ def pad_points(points: np.ndarray, num_points: int) -> tuple[np.ndarray, np.ndar
   return padded, valid
 
 
+def tool_point(states: jax.Array, offset) -> jax.Array:
+  """World position of a point fixed in the end-effector frame: eef + R(axis-angle) @ offset.
+
+  For a tool held rigidly (the peg of Poke Cube, the hook of Hook Cube) the tool's working end
+  is such a point, so it is known from proprioception and the tool's geometry alone. Rodrigues'
+  formula R v = v cos t + (k x v) sin t + k (k . v)(1 - cos t), axis k, angle t = |axis-angle|.
+
+  Args:
+    states: (B, 8) eef position (3), axis-angle (3), gripper qpos (2).
+    offset: (3,) metres in the end-effector frame.
+
+  Returns:
+    (B, 3) float32.
+  """
+  states = jnp.asarray(states, jnp.float32)
+  if states.ndim != 2 or states.shape[-1] != 8:
+    raise ValueError(
+      f"states: expected (B, 8) = eef pos, axis-angle, gripper qpos, got {tuple(states.shape)}"
+    )
+  offset = jnp.asarray(offset, jnp.float32)
+  if offset.shape != (3,):
+    raise ValueError(f"tool offset: expected (x, y, z) metres in the end-effector frame, got {offset.shape}")
+  aa = states[:, 3:6]
+  angle = jnp.linalg.norm(aa, axis=-1, keepdims=True)  # (B, 1)
+  axis = aa / jnp.where(angle > 1e-12, angle, 1.0)  # any unit axis is right at angle 0
+  v = jnp.broadcast_to(offset, aa.shape)
+  cos, sin = jnp.cos(angle), jnp.sin(angle)
+  rotated = v * cos + jnp.cross(axis, v) * sin + axis * jnp.sum(axis * v, -1, keepdims=True) * (1 - cos)
+  return states[:, :3] + rotated
+
+
+def with_tool_point(
+  states: jax.Array, offset, event_points: jax.Array | None, event_valid: jax.Array | None
+) -> tuple[jax.Array, jax.Array]:
+  """(event_points, event_valid) with ``tool_point(states, offset)`` appended as one more valid
+  point (B, K + 1, 3) / (B, K + 1), so the mask also marks the tool's working end."""
+  tool = tool_point(states, offset)[:, None, :]  # (B, 1, 3)
+  ones = jnp.ones(tool.shape[:2], bool)
+  if event_points is None:
+    return tool, ones
+  event_points = jnp.asarray(event_points, jnp.float32)
+  if event_valid is None:
+    event_valid = jnp.ones(event_points.shape[:2], bool)
+  return jnp.concatenate([event_points, tool], 1), jnp.concatenate([jnp.asarray(event_valid, bool), ones], 1)
+
+
 def _mask_points(eef_pos, event_points, event_valid) -> tuple[jax.Array, jax.Array]:
   """[eef, events] points (B, 1 + K, 3) float32 and their validity (B, 1 + K) bool, checked."""
   eef_pos = jnp.asarray(eef_pos, jnp.float32)

@@ -59,7 +59,7 @@ class _TokenAtTheTcp:
   """Token 0: all weight on the voxel nearest the TCP of the last observed frame; token 1: uniform."""
 
   def __init__(self, centers):
-    self.centers = jnp.asarray(centers)  # (X, Y, Z, 3)
+    self.voxel_centers = self.centers = jnp.asarray(centers)  # (X, Y, Z, 3)
 
   def token_weights(self, params, obs):
     del params
@@ -75,7 +75,7 @@ def test_expert_states_through_a_stand_in_policy():
   env = envs.make("poke_cube", image_hw=(16, 16))
   bounds, grid, radius, steps = ((0.15, -0.35, -0.02), (0.85, 0.35, 0.40)), (10, 10, 10), 0.08, (0, 3, 5)
   centers = geometry.voxel_centers(bounds, grid)
-  run = token_focus.make_token_focus(env, _TokenAtTheTcp(centers), bounds, 2, steps, radius)
+  run = token_focus.make_token_focus(env, _TokenAtTheTcp(centers), 2, steps, radius)
   out = jax.device_get(run(None, jnp.zeros(4), jax.random.split(jax.random.PRNGKey(1), 3)))
   assert out["mass"].shape == (3, 3, 3) and out["points"].shape == (3, 3, 3, 3)
   points = np.asarray(out["points"], np.float64)
@@ -107,9 +107,11 @@ def test_expert_states_through_a_stand_in_policy():
 def test_bad_policies_and_steps_are_named():
   env = envs.make("poke_cube", image_hw=(16, 16))
   with pytest.raises(ValueError, match="has no spatial tokens"):
-    token_focus.make_token_focus(env, object(), ((0, 0, 0), (1, 1, 1)), 2, (0,), 0.1)
+    token_focus.make_token_focus(env, object(), 2, (0,), 0.1)
   with pytest.raises(ValueError, match=r"expected control steps in \[0, 60\)"):
-    token_focus.make_token_focus(
-      env, _TokenAtTheTcp(np.zeros((1, 1, 1, 3))), ((0, 0, 0), (1, 1, 1)), 2, (60,), 0.1
-    )
+    token_focus.make_token_focus(env, _TokenAtTheTcp(np.zeros((1, 1, 1, 3))), 2, (60,), 0.1)
+  image_ablation = _TokenAtTheTcp(np.zeros((1, 1, 1, 3)))
+  image_ablation.ablation = type("Ablation", (), {"representation": "image"})()
+  with pytest.raises(ValueError, match="weigh image pixels"):
+    token_focus.make_token_focus(env, image_ablation, 2, (0,), 0.1)
   assert token_focus.default_steps(80) == (0, 20, 40, 60) and token_focus.default_steps(6) == (0, 1, 3, 4)

@@ -65,8 +65,8 @@ def instruction_embedding(config, env: envs.TabletopEnv) -> np.ndarray:
 
 
 def load_checkpoint_policy(directory: str, args: argparse.Namespace):
-  """(env, policy with fixed sampler, params, text embedding, EvalConfig, method name, saved train
-  config) from a checkpoint dir; the method name is the saved config.model.method."""
+  """(env, policy with fixed sampler, params, text embedding, EvalConfig, method name) from a
+  checkpoint dir; the method name is the saved config.model.method."""
   from vdp_jax import checkpoint  # pylint: disable=import-outside-toplevel
 
   if not os.path.isdir(directory):
@@ -98,8 +98,7 @@ def load_checkpoint_policy(directory: str, args: argparse.Namespace):
   sampler = rollout.FixedSampler(
     policy, args.num_inference_steps or config.eval.num_inference_steps, args.sampler or config.eval.sampler
   )
-  text = instruction_embedding(config, env)
-  return env, sampler, params, text, eval_config, str(config.model.method), config
+  return env, sampler, params, instruction_embedding(config, env), eval_config, str(config.model.method)
 
 
 def run_policies(env, named_policies, config: rollout.EvalConfig, text, out_dir: str | None):
@@ -122,9 +121,7 @@ def run_policies(env, named_policies, config: rollout.EvalConfig, text, out_dir:
   return reports
 
 
-def run_token_focus(
-  env, policy, params, text, config: rollout.EvalConfig, train_config, args, name: str
-) -> int:
+def run_token_focus(env, policy, params, text, config: rollout.EvalConfig, args, name: str) -> int:
   """--token_focus: prints the table of ``vdp_jax.eval.token_focus`` and writes
   ``<out>/<task>_<name>_token_focus.json``; 0."""
   import jax  # pylint: disable=import-outside-toplevel
@@ -132,9 +129,7 @@ def run_token_focus(
   from vdp_jax.eval import token_focus  # pylint: disable=import-outside-toplevel
 
   steps = token_focus.default_steps(env.episode_length)
-  run = token_focus.make_token_focus(
-    env, policy, train_config.model.volume.bounds, config.num_frames, steps, args.focus_radius
-  )
+  run = token_focus.make_token_focus(env, policy, config.num_frames, steps, args.focus_radius)
   keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_episodes)
   report = token_focus.summarize(
     env, run(params, jnp.asarray(text, jnp.float32), keys), steps, args.focus_radius
@@ -195,12 +190,10 @@ def main(argv: list[str] | None = None) -> int:
     baselines.append(args.require_better_than)
 
   if args.checkpoint:
-    env, policy, params, text, config, method, train_config = load_checkpoint_policy(args.checkpoint, args)
+    env, policy, params, text, config, method = load_checkpoint_policy(args.checkpoint, args)
     named = [(args.name or method, policy, params)]
     if args.token_focus:
-      return run_token_focus(
-        env, policy.policy, params, text, config, train_config, args, args.name or method
-      )
+      return run_token_focus(env, policy.policy, params, text, config, args, args.name or method)
   else:
     config = rollout.EvalConfig(
       num_episodes=args.episodes,

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vdp_jax import envs, geometry
+from vdp_jax import envs
 from vdp_jax.eval import rollout
 
 
@@ -75,7 +75,6 @@ def effective_voxels(weights: jax.Array) -> jax.Array:
 def make_token_focus(
   env: envs.TabletopEnv,
   policy: Any,
-  bounds: Any,
   num_frames: int,
   steps: Sequence[int],
   radius: float,
@@ -90,9 +89,8 @@ def make_token_focus(
   evaluator does) and measures its token weights near ``env.focus_points`` of step t.
 
   Args:
-    policy: an object with ``token_weights(params, obs) -> (B, N, X, Y, Z)`` (VolumeDP and its
-      learned-token ablations).
-    bounds: (2, 3) the volume bounds of the policy's config (``config.model.volume.bounds``).
+    policy: an object with ``token_weights(params, obs) -> (B, N, X, Y, Z)`` and the world centres
+      of those voxels ``voxel_centers`` (X, Y, Z, 3) (VolumeDP and its learned-token ablations).
     steps: control steps, each in [0, env.episode_length).
   """
   if not hasattr(policy, "token_weights"):
@@ -100,6 +98,12 @@ def make_token_focus(
       f"token focus: {type(policy).__name__} has no spatial tokens (a 2D baseline or a token-selection "
       "ablation); it needs a VolumeDP policy with learned token weights"
     )
+  if getattr(getattr(policy, "ablation", None), "representation", "volume") != "volume":
+    raise ValueError(
+      "token focus: this policy's tokens weigh image pixels (the image-representation ablation, Table IV "
+      "b), not voxels; there is no volume to measure"
+    )
+  centers = jnp.asarray(policy.voxel_centers, jnp.float32)  # (X, Y, Z, 3)
   steps = tuple(int(t) for t in steps)
   if not steps or min(steps) < 0 or max(steps) >= env.episode_length:
     raise ValueError(f"token focus steps: expected control steps in [0, {env.episode_length}), got {steps}")
@@ -120,12 +124,11 @@ def make_token_focus(
       frames = jnp.clip(jnp.arange(t - num_frames + 1, t + 1), 0)  # (num_frames,)
       history = {k: jnp.swapaxes(v[frames], 0, 1) for k, v in obs.items()}  # (B, num_frames, ...)
       weights = policy.token_weights(params, rollout.policy_observation(env, history, text))
-      if weights.ndim != 5:
+      if weights.ndim != 5 or weights.shape[2:] != centers.shape[:3]:
         raise ValueError(
-          f"token focus: the policy's token weights are {tuple(weights.shape)}, not (B, N, X, Y, Z): the "
-          "image-representation ablation has no volume to measure"
+          f"token focus: the policy's token weights are {tuple(weights.shape)}, expected (B, N) + the "
+          f"grid of its voxel_centers {tuple(centers.shape[:3])}"
         )
-      centers = jnp.asarray(geometry.voxel_centers(bounds, weights.shape[2:]))
       out.append(
         {
           **mass_near(weights, centers, points[t], radius),

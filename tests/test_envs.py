@@ -121,6 +121,11 @@ def test_focus_points_are_the_named_bodies(run):
       mocap = int(model.body_mocapid[body])
       expected = np.asarray(data.mocap_pos[:, mocap] if mocap >= 0 else data.xpos[:, body])
     np.testing.assert_allclose(points[:, p], expected, atol=1e-6, err_msg=f"{env.name}: {name}")
+  if env.name == "hook_cube":  # the offset README and configs/common.py give for tokens.aux_tool_offset
+    from vdp_jax.models import tokens
+
+    tool = tokens.tool_point(run.state0.obs["state"], (0.2, 0.04, 0.0))
+    np.testing.assert_allclose(np.asarray(tool), points[:, names.index("hook")], atol=1e-6)
 
 
 def test_state_axis_angle_matches_hand_quaternion(run):

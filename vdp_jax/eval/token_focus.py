@@ -10,12 +10,12 @@ each of the env's ``focus_point_names`` (the TCP, the objects, the targets):
 * ``peaked``: the fraction of tokens whose highest-weight voxel lies within ``radius``;
 * ``uniform``: the share of voxels within ``radius`` (``mass`` for uniform weights), the chance level.
 
-``mass / uniform`` is how many times more weight lies near the point than chance. Apart from the
-points, ``effective_voxels`` (``effective_voxels``: exp of each token's entropy, averaged over
-tokens) says how many voxels a token spreads over: 1 for a one-hot token, X*Y*Z for a uniform one. The auxiliary
-supervision (``tokens.aux_bce_loss``) rewards weight near the TCP and the gripper-change
-points only, so on tasks whose tool never changes grip (Poke Cube, Hook Cube) it can pull the
-tokens to the TCP and away from the objects; this is how to see whether it does.
+``mass / uniform`` is how many times more weight lies near the point than chance, and
+``effective_voxels`` (exp of each token's weight entropy, averaged over tokens) how many voxels a
+token spreads over: 1 for a one-hot token, X*Y*Z for a uniform one. The auxiliary supervision
+(``tokens.aux_bce_loss``) marks the TCP and the gripper-change points only, so on tasks whose
+tool never changes grip (Poke Cube, Hook Cube) nothing tells the tokens where the objects are;
+this measures whether they find them anyway (RESULTS.md: at the quickstart budget they do not).
 
     python -m vdp_jax.evaluate --checkpoint=runs/x/checkpoints --token_focus --episodes=16
 """

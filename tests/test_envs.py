@@ -105,7 +105,8 @@ def test_expert_passes_every_subgoal_and_none_hold_at_reset(run):
 
 def test_focus_points_are_the_named_bodies(run):
   """env.focus_points (the token-focus diagnostic's points): the TCP first, then each name's
-  MuJoCo body (a mocap body's commanded position) or, failing a body, geom, looked up by name."""
+  MuJoCo body (a mocap body's commanded position) or, failing a body, geom or site, looked up by
+  name."""
   env, data, info = run.env, run.state0.pipeline_state, run.state0.info
   points = np.asarray(jax.vmap(env.focus_points)(data, info))
   names = env.focus_point_names
@@ -116,16 +117,22 @@ def test_focus_points_are_the_named_bodies(run):
     try:
       body = model.body(name).id
     except KeyError:
-      expected = np.asarray(data.geom_xpos[:, model.geom(name).id])
+      try:
+        expected = np.asarray(data.geom_xpos[:, model.geom(name).id])
+      except KeyError:
+        expected = np.asarray(data.site_xpos[:, model.site(name).id])
     else:
       mocap = int(model.body_mocapid[body])
       expected = np.asarray(data.mocap_pos[:, mocap] if mocap >= 0 else data.xpos[:, body])
     np.testing.assert_allclose(points[:, p], expected, atol=1e-6, err_msg=f"{env.name}: {name}")
-  if env.name == "hook_cube":  # the offset README and configs/common.py give for tokens.aux_tool_offset
+  # The offsets README and configs/common.py give for tokens.aux_tool_offset.
+  tool_ends = {"hook_cube": ("hook", (0.2, 0.04, 0.0)), "poke_cube": ("peg_tip", (0.119, 0.0, 0.0))}
+  if env.name in tool_ends:
     from vdp_jax.models import tokens
 
-    tool = tokens.tool_point(run.state0.obs["state"], (0.2, 0.04, 0.0))
-    np.testing.assert_allclose(np.asarray(tool), points[:, names.index("hook")], atol=1e-6)
+    name, offset = tool_ends[env.name]
+    tool = tokens.tool_point(run.state0.obs["state"], offset)
+    np.testing.assert_allclose(np.asarray(tool), points[:, names.index(name)], atol=1e-6)
 
 
 def test_state_axis_angle_matches_hand_quaternion(run):

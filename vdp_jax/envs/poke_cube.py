@@ -47,6 +47,9 @@ class PokeCube(base.TabletopEnv):
       f'pos="{PEG_GRASP_X} 0 0" euler="0 1.5707963 0" material="peg" mass="0.04" '
       f'friction="0.2 0.005 0.0001" '
       f'contype="{scene.BIT_GRIPPER}" conaffinity="{scene.BIT_OBJECT}"/>'
+      # The peg's working end, for the token-focus diagnostic; group 5 and clear, so no
+      # renderer draws it, and a site takes no part in the physics.
+      f'<site name="peg_tip" pos="{PEG_TIP_X} 0 0" size="0.004" group="5" rgba="0 0 0 0"/>'
     )
 
   def contact_xml(self):
@@ -104,10 +107,13 @@ class PokeCube(base.TabletopEnv):
     data = data.replace(qpos=qpos, mocap_pos=data.mocap_pos.at[goal_mocap].set(goal))
     return data, {"goal_pos": goal, "cube_xy0": cube_xy}, jnp.ones(())
 
-  focus_point_names = ("tcp", "cube", "goal")
+  focus_point_names = ("tcp", "peg_tip", "cube", "goal")
 
   def focus_points(self, data, info):
-    return self._tcp_and(data, data.xpos[self._ids()[2]], info["goal_pos"])
+    """The TCP, the peg's tip (the tool's working end, PEG_TIP_X ahead of the TCP), the cube
+    and the goal square."""
+    tip = data.site_xpos[self.mj_model.site("peg_tip").id]
+    return self._tcp_and(data, tip, data.xpos[self._ids()[2]], info["goal_pos"])
 
   subgoal_names = ("cube_pushed_2cm", "cube_halfway")
 

@@ -51,7 +51,10 @@ that finished (no std with one seed); failed and pending seeds are counted in th
 `62.5 ± 4.4 (1/3 failed)` or `– (3/3 failed)`. Average: the mean of the task means (as in the
 paper), only when every task has one. The best mean of a column is bold (ties too; nothing when
 all are equal). A report with non-finite physics episodes (excluded from its rate by
-vdp_jax.evaluate) is marked †.
+vdp_jax.evaluate) is marked †. Every method of a seed is evaluated on the same resets, so below
+the stage tables each method is paired with the first one episode by episode: episodes that only
+one of them wins, and the exact sign-test p of those (`paired_comparisons`; with few seeds this
+says more than the unpaired intervals).
 
 --shard=k/n runs every n-th run from the k-th, so n processes (one per GPU, e.g.
 CUDA_VISIBLE_DEVICES=k) share one workdir; each one's outputs cover all runs finished so far,
@@ -476,6 +479,10 @@ def read_run(directory: str, method: str, task: str, seed: int) -> dict[str, Any
       mean_length=report.get("mean_length"),
       errors=list(report.get("errors", [])),
       subgoal_rates=dict(report.get("subgoal_rates", {})),
+      # Per-episode outcomes and the reset seed: runs that share them played the same resets,
+      # so they can be compared episode by episode (paired_comparisons).
+      episode_success=[bool(x) for x in report.get("success", [])],
+      eval_seed=report.get("seed"),
     )
     return record
   if result.get("status") == "failed":
@@ -544,14 +551,98 @@ def format_cell(cell: Mapping[str, Any], best: float | None) -> str:
   return text + (f" ({', '.join(notes)})" if notes else "")
 
 
+def sign_test_p(only_a: int, only_b: int) -> float:
+  """Exact two-sided sign test (McNemar's exact test) on discordant pairs: under H0 each of the
+  n = only_a + only_b discordant episodes goes either way with probability 1/2, so
+  p = min(1, 2 P(Binomial(n, 1/2) <= min(only_a, only_b))); 1.0 when n = 0."""
+  if only_a < 0 or only_b < 0:
+    raise ValueError(f"sign test: counts must be >= 0, got {only_a}, {only_b}")
+  n = only_a + only_b
+  tail = sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1))
+  return min(1.0, 2 * tail / 2**n) if n else 1.0
+
+
+def paired_comparisons(
+  records: Iterable[Mapping[str, Any]], methods: Sequence[str], tasks: Sequence[str]
+) -> list[dict[str, Any]]:
+  """Each method against the first one (the reference), episode by episode, per task.
+
+  Two finished runs of one task and seed are paired when their reports share the evaluation seed
+  and the episode count (the same resets; compare.py gives every method of a seed the same one).
+  Per (method, task), over the seeds where a pair exists: episodes won only by the reference, only
+  by the method, both, neither, and the exact sign-test p of the discordant ones (pooling seeds is
+  valid: under H0 every discordant episode is a fair coin). Methods or tasks without a pair are
+  left out."""
+  if len(methods) < 2:
+    return []
+  runs = {
+    (r["method"], r["task"], r["seed"]): r
+    for r in records
+    if r["status"] == "done" and r.get("episode_success")
+  }
+  reference, out = methods[0], []
+  for task in tasks:
+    for method in methods[1:]:
+      counts, seeds = [0, 0, 0, 0], []  # only reference, only method, both, neither
+      for seed in sorted(s for (m, t, s) in runs if m == method and t == task):
+        run, ref = runs[(method, task, seed)], runs.get((reference, task, seed))
+        if ref is None or ref.get("eval_seed") != run.get("eval_seed"):
+          continue
+        a, b = ref["episode_success"], run["episode_success"]
+        if len(a) != len(b):
+          continue
+        seeds.append(seed)
+        for x, y in zip(a, b):
+          counts[(0 if x else 1) if x != y else (2 if x else 3)] += 1
+      if seeds:
+        out.append(
+          {
+            "reference": reference,
+            "method": method,
+            "task": task,
+            "seeds": seeds,
+            "only_reference": counts[0],
+            "only_method": counts[1],
+            "both": counts[2],
+            "neither": counts[3],
+            "p": sign_test_p(counts[0], counts[1]),
+          }
+        )
+  return out
+
+
+def format_paired(pairs: Sequence[Mapping[str, Any]], methods: Sequence[Method]) -> list[str]:
+  """Markdown lines of the paired_comparisons table (nothing without pairs)."""
+  if not pairs:
+    return []
+  label = {m.name: m.label for m in methods}
+  lines = [
+    "",
+    f"Paired against {label[pairs[0]['reference']]} over the same evaluation resets: episodes that succeed "
+    "only with the reference, only with the method, with both; p: exact two-sided sign test on the "
+    "episodes where they differ.",
+    "",
+    "| Method | Task | seeds | only reference | only method | both | p |",
+    "|---|---|---|---:|---:|---:|---:|",
+  ]
+  for pair in pairs:
+    lines.append(
+      f"| {label[pair['method']]} | {task_label(pair['task'])} | {', '.join(map(str, pair['seeds']))} | "
+      f"{pair['only_reference']} | {pair['only_method']} | {pair['both']} | {pair['p']:.3g} |"
+    )
+  return lines
+
+
 def format_markdown(
   summary: Mapping[str, Any],
   methods: Sequence[Method],
   tasks: Sequence[str],
   seeds: Sequence[int],
   episodes: Sequence[int] = (),
+  pairs: Sequence[Mapping[str, Any]] = (),
 ) -> str:
-  """Table II of the paper: rows = methods, columns = tasks + Average, caption and footnotes."""
+  """Table II of the paper: rows = methods, columns = tasks + Average, caption and footnotes;
+  the stage tables, and the paired table of `pairs` (paired_comparisons) where given."""
   cells, average = summary["cells"], summary["average"]
   names = [m.name for m in methods]
   episode_text = "/".join(str(e) for e in sorted(set(episodes))) or "?"
@@ -577,6 +668,7 @@ def format_markdown(
       row.append(f"**{pct:.1f}**" if best_avg is not None and pct == best_avg else f"{pct:.1f}")
     lines.append(f"| {method.label} | " + " | ".join(row) + " |")
   lines += format_subgoals(summary, methods, tasks)
+  lines += format_paired(pairs, methods)
   variants = [m for m in methods if m.name not in METHODS]
   if variants:
     lines += ["", "Variants:"]
@@ -784,7 +876,8 @@ def write_outputs(
   names = [m.name for m in methods]
   summary = aggregate(records, names, tasks)
   episodes = [r["episodes"] for r in records if r["status"] == "done" and r.get("episodes")]
-  table = format_markdown(summary, methods, tasks, seeds, episodes)
+  pairs = paired_comparisons(records, names, tasks)
+  table = format_markdown(summary, methods, tasks, seeds, episodes, pairs)
   os.makedirs(workdir, exist_ok=True)
   with open(os.path.join(workdir, f"{name}.md"), "w", encoding="utf-8") as f:
     f.write(table)
@@ -800,6 +893,7 @@ def write_outputs(
       "seeds": list(seeds),
       "runs": records,
       "summary": summary,
+      "paired": pairs,
     },
   )
   return table

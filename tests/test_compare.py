@@ -362,6 +362,74 @@ def test_stage_tables_average_the_seeds_subgoal_rates_by_hand(tmp_path, capsys):
   capsys.readouterr()
 
 
+def test_sign_test_p_by_hand():
+  # 5 against 15 of 20 discordant: 2 (C(20,0) + ... + C(20,5)) / 2^20 = 2 * 21700 / 1048576.
+  assert compare.sign_test_p(5, 15) == pytest.approx(43400 / 1048576, rel=1e-12)
+  assert compare.sign_test_p(15, 5) == compare.sign_test_p(5, 15)
+  assert compare.sign_test_p(0, 5) == pytest.approx(2 / 32)  # one of 32 outcomes each way
+  assert compare.sign_test_p(0, 0) == 1.0 and compare.sign_test_p(1, 0) == 1.0
+  assert compare.sign_test_p(3, 3) == 1.0  # the tail passes 1/2: capped
+  with pytest.raises(ValueError, match="counts must be >= 0"):
+    compare.sign_test_p(-1, 2)
+
+
+def _paired(method, seed, outcomes, eval_seed):
+  rate = sum(outcomes) / len(outcomes)
+  return {**_rec(method, "poke_cube", seed, rate=rate), "episode_success": outcomes, "eval_seed": eval_seed}
+
+
+def test_paired_comparisons_count_episodes_by_hand(tmp_path, capsys):
+  T, F = True, False
+  records = [
+    _paired("volumedp", 0, [T, T, F, F, T], 1000),
+    _paired("no_aux", 0, [T, F, T, T, F], 1000),  # only ref: 2 (eps 1, 4); only method: 2; both 1
+    _paired("volumedp", 1, [F, F, F, F], 1001),
+    _paired("no_aux", 1, [T, T, T, F], 1001),  # only method: 3; neither 1
+    _paired("volumedp", 2, [T, T], 1002),
+    _paired("no_aux", 2, [F, F], 9999),  # other resets: not paired
+    _paired("bc", 0, [F, F, F], 1000),  # other episode count: not paired
+    _rec("bc", "poke_cube", 1, status="failed"),
+  ]
+  pairs = compare.paired_comparisons(records, ["volumedp", "bc", "no_aux"], ["poke_cube", "hook_cube"])
+  assert pairs == [
+    {
+      "reference": "volumedp",
+      "method": "no_aux",
+      "task": "poke_cube",
+      "seeds": [0, 1],
+      "only_reference": 2,
+      "only_method": 5,
+      "both": 1,
+      "neither": 1,
+      "p": pytest.approx(2 * (1 + 7 + 21) / 2**7),
+    }
+  ]
+  methods = [
+    Method("volumedp", {"model.method": "volumedp"}),
+    Method("bc", {"model.method": "bc"}),
+    METHODS[2],
+  ]
+  assert compare.format_paired(pairs, methods)[-1] == "| no_aux | Poke Cube | 0, 1 | 2 | 5 | 1 | 0.453 |"
+  assert compare.paired_comparisons(records, ["volumedp"], ["poke_cube"]) == []
+  # From reports on disk (per-episode "success" and the reset "seed") to compare.md and .json.
+  for method, outcomes in (("volumedp", [1, 1, 0, 1]), ("no_aux", [0, 0, 0, 1])):
+    report = tmp_path / f"runs/{method}/poke_cube/seed3/eval_final/poke_cube_{method}.json"
+    _write(
+      str(report),
+      {"success_rate": sum(outcomes) / 4, "episodes": 4, "errors": [], "success": outcomes, "seed": 1003},
+    )
+  assert (
+    compare.main(
+      [f"--workdir={tmp_path}", "--summary_only", "--methods=volumedp,no_aux=model.tokens.aux_weight=0.0"]
+    )
+    == 0
+  )
+  assert "| no_aux | Poke Cube | 3 | 2 | 0 | 1 | 0.5 |\n" in (tmp_path / "compare.md").read_text()
+  saved = json.loads((tmp_path / "compare.json").read_text())
+  assert saved["paired"][0]["only_reference"] == 2 and saved["runs"][0]["episode_success"] == [T, T, F, T]
+  capsys.readouterr()
+
+
 def test_stage_plot_draws_the_stage_table_numbers():
   import matplotlib.pyplot as plt
 

@@ -53,8 +53,7 @@ paper), only when every task has one. The best mean of a column is bold (ties to
 all are equal). A report with non-finite physics episodes (excluded from its rate by
 vdp_jax.evaluate) is marked †. Every method of a seed is evaluated on the same resets, so below
 the stage tables each method is paired with the first one episode by episode: episodes that only
-one of them wins, and the exact sign-test p of those (`paired_comparisons`; with few seeds this
-says more than the unpaired intervals).
+one of them wins, and the exact sign-test p of those (`paired_comparisons`).
 
 --shard=k/n runs every n-th run from the k-th, so n processes (one per GPU, e.g.
 CUDA_VISIBLE_DEVICES=k) share one workdir; each one's outputs cover all runs finished so far,

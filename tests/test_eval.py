@@ -189,7 +189,7 @@ def test_evaluate_serves_a_checkpoint_beside_the_random_baseline(tmp_path, capsy
   assert evaluate.main(args + ["--token_focus", "--name=tiny", "--out", str(out)]) == 0
   assert "token weight within 8 cm" in capsys.readouterr().out
   focus = json.loads((out / "poke_cube_tiny_token_focus.json").read_text())
-  assert list(focus["points"]) == ["tcp", "cube", "goal"] and focus["steps"] == [0, 1, 3, 4]
+  assert list(focus["points"]) == ["tcp", "peg_tip", "cube", "goal"] and focus["steps"] == [0, 1, 3, 4]
   assert 1 <= focus["effective_voxels"] <= focus["num_voxels"]
   for point in focus["points"].values():
     assert 0 <= point["mass"] <= 1 and 0 < point["uniform"] < 1 and len(point["per_step"]["mass"]) == 4

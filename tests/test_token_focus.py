@@ -77,14 +77,15 @@ def test_expert_states_through_a_stand_in_policy():
   centers = geometry.voxel_centers(bounds, grid)
   run = token_focus.make_token_focus(env, _TokenAtTheTcp(centers), 2, steps, radius)
   out = jax.device_get(run(None, jnp.zeros(4), jax.random.split(jax.random.PRNGKey(1), 3)))
-  assert out["mass"].shape == (3, 3, 3) and out["points"].shape == (3, 3, 3, 3)
+  num_points = len(env.focus_point_names)  # tcp, peg_tip, cube, goal
+  assert out["mass"].shape == (3, 3, num_points) and out["points"].shape == (3, 3, num_points, 3)
   points = np.asarray(out["points"], np.float64)
   flat = centers.reshape(-1, 3).astype(np.float64)
   assert not np.allclose(points[0, :, 0], points[-1, :, 0])  # the expert moved the TCP
   for s in range(len(steps)):
     for b in range(3):
       tcp_voxel = flat[np.argmin(np.linalg.norm(flat - points[s, b, 0], axis=-1))]
-      for p in range(3):
+      for p in range(num_points):
         dist = np.linalg.norm(flat - points[s, b, p], axis=-1)
         uniform = np.mean(dist <= radius)
         one_hot_near = float(np.linalg.norm(tcp_voxel - points[s, b, p]) <= radius)
@@ -96,7 +97,7 @@ def test_expert_states_through_a_stand_in_policy():
   np.testing.assert_allclose(out["effective_voxels"], np.full((3, 3), (1 + 1000) / 2), rtol=1e-4)
   assert int(out["num_voxels"]) == 1000
   report = token_focus.summarize(env, out, steps, radius)
-  assert list(report["points"]) == ["tcp", "cube", "goal"] and report["episodes"] == 3
+  assert list(report["points"]) == ["tcp", "peg_tip", "cube", "goal"] and report["episodes"] == 3
   tcp = report["points"]["tcp"]
   assert tcp["mass"] == pytest.approx(float(np.mean(out["mass"][:, :, 0])))
   assert tcp["ratio"] == pytest.approx(tcp["mass"] / tcp["uniform"]) and tcp["ratio"] > 10

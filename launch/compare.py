@@ -481,6 +481,9 @@ def read_run(directory: str, method: str, task: str, seed: int) -> dict[str, Any
       # Per-episode outcomes and the reset seed: runs that share them played the same resets,
       # so they can be compared episode by episode (paired_comparisons).
       episode_success=[bool(x) for x in report.get("success", [])],
+      episode_subgoals={
+        stage: [bool(x) for x in reached] for stage, reached in (report.get("subgoals_reached") or {}).items()
+      },
       eval_seed=report.get("seed"),
     )
     return record
@@ -561,6 +564,22 @@ def sign_test_p(only_a: int, only_b: int) -> float:
   return min(1.0, 2 * tail / 2**n) if n else 1.0
 
 
+def _pair_counts(reference: Sequence[bool], method: Sequence[bool], counts: list[int]) -> None:
+  """Adds to `counts` = [only reference, only method, both, neither] one entry per episode."""
+  for x, y in zip(reference, method):
+    counts[(0 if x else 1) if x != y else (2 if x else 3)] += 1
+
+
+def _count_fields(counts: Sequence[int]) -> dict[str, Any]:
+  return {
+    "only_reference": counts[0],
+    "only_method": counts[1],
+    "both": counts[2],
+    "neither": counts[3],
+    "p": sign_test_p(counts[0], counts[1]),
+  }
+
+
 def paired_comparisons(
   records: Iterable[Mapping[str, Any]], methods: Sequence[str], tasks: Sequence[str]
 ) -> list[dict[str, Any]]:
@@ -570,8 +589,9 @@ def paired_comparisons(
   and the episode count (the same resets; compare.py gives every method of a seed the same one).
   Per (method, task), over the seeds where a pair exists: episodes won only by the reference, only
   by the method, both, neither, and the exact sign-test p of the discordant ones (pooling seeds is
-  valid: under H0 every discordant episode is a fair coin). Methods or tasks without a pair are
-  left out."""
+  valid: under H0 every discordant episode is a fair coin). The same counts per intermediate stage
+  ("stages": whether an episode ever reached it) where every paired seed's two reports have that
+  stage per episode (``subgoals_reached``). Methods or tasks without a pair are left out."""
   if len(methods) < 2:
     return []
   runs = {
@@ -582,7 +602,8 @@ def paired_comparisons(
   reference, out = methods[0], []
   for task in tasks:
     for method in methods[1:]:
-      counts, seeds = [0, 0, 0, 0], []  # only reference, only method, both, neither
+      counts, seeds = [0, 0, 0, 0], []
+      stage_counts: dict[str, list[int]] | None = None  # stages every paired seed has, in order
       for seed in sorted(s for (m, t, s) in runs if m == method and t == task):
         run, ref = runs[(method, task, seed)], runs.get((reference, task, seed))
         if ref is None or ref.get("eval_seed") != run.get("eval_seed"):
@@ -591,8 +612,14 @@ def paired_comparisons(
         if len(a) != len(b):
           continue
         seeds.append(seed)
-        for x, y in zip(a, b):
-          counts[(0 if x else 1) if x != y else (2 if x else 3)] += 1
+        _pair_counts(a, b, counts)
+        sa, sb = ref.get("episode_subgoals") or {}, run.get("episode_subgoals") or {}
+        here = [st for st in sa if len(sa[st]) == len(a) and len(sb.get(st, ())) == len(a)]
+        if stage_counts is None:
+          stage_counts = {st: [0, 0, 0, 0] for st in here}
+        stage_counts = {st: c for st, c in stage_counts.items() if st in here}
+        for st, c in stage_counts.items():
+          _pair_counts(sa[st], sb[st], c)
       if seeds:
         out.append(
           {
@@ -600,11 +627,8 @@ def paired_comparisons(
             "method": method,
             "task": task,
             "seeds": seeds,
-            "only_reference": counts[0],
-            "only_method": counts[1],
-            "both": counts[2],
-            "neither": counts[3],
-            "p": sign_test_p(counts[0], counts[1]),
+            **_count_fields(counts),
+            "stages": {st: _count_fields(c) for st, c in (stage_counts or {}).items()},
           }
         )
   return out
@@ -629,6 +653,21 @@ def format_paired(pairs: Sequence[Mapping[str, Any]], methods: Sequence[Method])
       f"| {label[pair['method']]} | {task_label(pair['task'])} | {', '.join(map(str, pair['seeds']))} | "
       f"{pair['only_reference']} | {pair['only_method']} | {pair['both']} | {pair['p']:.3g} |"
     )
+  staged = [pair for pair in pairs if pair.get("stages")]
+  if staged:
+    lines += [
+      "",
+      "The same by intermediate stage (episodes that ever reached it):",
+      "",
+      "| Method | Task | stage | only reference | only method | both | p |",
+      "|---|---|---|---:|---:|---:|---:|",
+    ]
+    for pair in staged:
+      for stage, c in pair["stages"].items():
+        lines.append(
+          f"| {label[pair['method']]} | {task_label(pair['task'])} | {stage} | "
+          f"{c['only_reference']} | {c['only_method']} | {c['both']} | {c['p']:.3g} |"
+        )
   return lines
 
 

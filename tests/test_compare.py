@@ -402,6 +402,7 @@ def test_paired_comparisons_count_episodes_by_hand(tmp_path, capsys):
       "both": 1,
       "neither": 1,
       "p": pytest.approx(2 * (1 + 7 + 21) / 2**7),
+      "stages": {},  # these reports have no per-episode stages
     }
   ]
   methods = [
@@ -427,6 +428,60 @@ def test_paired_comparisons_count_episodes_by_hand(tmp_path, capsys):
   assert "| no_aux | Poke Cube | 3 | 2 | 0 | 1 | 0.5 |\n" in (tmp_path / "compare.md").read_text()
   saved = json.loads((tmp_path / "compare.json").read_text())
   assert saved["paired"][0]["only_reference"] == 2 and saved["runs"][0]["episode_success"] == [T, T, F, T]
+  capsys.readouterr()
+
+
+def test_paired_stages_count_episodes_by_hand(tmp_path, capsys):
+  T, F = True, False
+  stages0 = {"cube_pushed_2cm": [T, T, F, F], "cube_halfway": [T, F, F, F]}
+  stages0_m = {"cube_pushed_2cm": [T, F, T, T], "cube_halfway": [F, F, T, F]}
+  records = [
+    {**_paired("volumedp", 0, [T, F, F, F], 1000), "episode_subgoals": stages0},
+    {**_paired("no_aux", 0, [F, F, F, F], 1000), "episode_subgoals": stages0_m},
+    # Seed 1 reports only the first stage for the method: cube_halfway is left out of the pool.
+    {
+      **_paired("volumedp", 1, [F, F], 1001),
+      "episode_subgoals": {"cube_pushed_2cm": [F, F], "cube_halfway": [F, F]},
+    },
+    {**_paired("no_aux", 1, [F, F], 1001), "episode_subgoals": {"cube_pushed_2cm": [T, F]}},
+  ]
+  (pair,) = compare.paired_comparisons(records, ["volumedp", "no_aux"], ["poke_cube"])
+  assert (pair["only_reference"], pair["only_method"], pair["both"], pair["neither"]) == (1, 0, 0, 5)
+  # pushed: seed 0 -> only ref ep 1, only method eps 2, 3, both ep 0; seed 1 -> only method ep 0, neither ep 1.
+  assert pair["stages"] == {
+    "cube_pushed_2cm": {
+      "only_reference": 1,
+      "only_method": 3,
+      "both": 1,
+      "neither": 1,
+      "p": pytest.approx(2 * (1 + 4) / 2**4),
+    }
+  }
+  methods = [
+    Method("volumedp", {"model.method": "volumedp"}),
+    Method("no_aux", {"model.tokens.aux_weight": 0.0}),
+  ]
+  lines = compare.format_paired([pair], methods)
+  assert lines[-1] == "| no_aux | Poke Cube | cube_pushed_2cm | 1 | 3 | 1 | 0.625 |"
+  # From reports on disk (evaluate's "subgoals_reached") through --summary_only to compare.md.
+  for method, outcomes, pushed in (("volumedp", [0, 0, 0], [1, 0, 0]), ("no_aux", [0, 1, 0], [1, 1, 1])):
+    report = tmp_path / f"runs/{method}/poke_cube/seed3/eval_final/poke_cube_{method}.json"
+    _write(
+      str(report),
+      {
+        "success_rate": sum(outcomes) / 3,
+        "episodes": 3,
+        "errors": [],
+        "success": outcomes,
+        "seed": 1003,
+        "subgoals_reached": {"cube_pushed_2cm": pushed},
+      },
+    )
+  argv = [f"--workdir={tmp_path}", "--summary_only", "--methods=volumedp,no_aux=model.tokens.aux_weight=0.0"]
+  assert compare.main(argv) == 0
+  assert (
+    "| no_aux | Poke Cube | cube_pushed_2cm | 0 | 2 | 1 | 0.5 |\n" in (tmp_path / "compare.md").read_text()
+  )
   capsys.readouterr()
 
 

@@ -76,6 +76,7 @@ def test_expert_random_and_nan_policies_through_one_evaluator(env, tmp_path):
   report = summarize(env, clean, dataclasses.replace(config, num_episodes=2), "expert_random")
   assert report["success_rate"] == 0.5 and report["errors"] == []
   assert report["subgoal_rates"] == {"cube_pushed_2cm": 0.5, "cube_halfway": 0.5}
+  assert report["subgoals_reached"] == {"cube_pushed_2cm": [True, False], "cube_halfway": [True, False]}
   assert report["lengths"][1] == env.episode_length and 1 <= report["lengths"][0] < env.episode_length
   frames = np.asarray(results["frames"])
   assert frames.shape == (env.episode_length, 2, *HW, 3) and frames.dtype == np.uint8
@@ -97,6 +98,8 @@ def test_nan_physics_is_reported_as_error(env):
   report = summarize(env, results, EvalConfig(num_episodes=2), "x")
   assert report["success_rate"] == 1.0  # the blown-up episode is excluded, not a failure
   assert report["subgoal_rates"] == {"cube_pushed_2cm": 1.0, "cube_halfway": 0.0}
+  # Per episode every episode is listed, the blown-up one too (its "success" entry is there as well).
+  assert report["subgoals_reached"] == {"cube_pushed_2cm": [True, True], "cube_halfway": [False, True]}
   assert "non-finite physics in episodes [1]" in report["errors"][0]
 
 

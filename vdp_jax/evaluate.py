@@ -13,9 +13,10 @@ runs those through the same rollout program on the same reset seeds, so the numb
 
 Writes ``<out>/<task>_<policy>.json`` (success rate with a 95% Wilson interval, episode
 lengths, the fraction of episodes that reached each of the task's intermediate stages,
-``subgoal_rates``), ``<task>_<policy>.gif`` (a few rollouts) and ``summary.png`` (all policies). Exit
-status 2 if any episode had non-finite physics (reported as an error, not counted as a
-failure); 1 if ``--require_better_than=<baseline>`` and the policy's success rate is not above it.
+``subgoal_rates``; per episode, ``success`` and ``subgoals_reached``), ``<task>_<policy>.gif`` (a
+few rollouts) and ``summary.png`` (all policies). Exit status 2 if any episode had non-finite
+physics (reported as an error, not counted as a failure); 1 if ``--require_better_than=<baseline>``
+and the policy's success rate is not above it.
 
 ``--token_focus`` (with ``--checkpoint`` of a VolumeDP policy) runs no rollout: it prints where the
 spatial tokens look on the scripted expert's states (``vdp_jax.eval.token_focus``) and writes

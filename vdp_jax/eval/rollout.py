@@ -305,6 +305,9 @@ def summarize(
       name: float(reached[valid, k].mean()) if trials else float("nan")
       for k, name in enumerate(env.subgoal_names)
     },
+    # Per episode, whether it ever reached each stage (all episodes, in the order of "success"), so
+    # two policies evaluated on the same resets can be compared stage by stage, episode by episode.
+    "subgoals_reached": {name: reached[:, k].tolist() for k, name in enumerate(env.subgoal_names)},
     "horizon": config.horizon,
     "execute": config.execute,
     "seed": config.seed,

@@ -634,6 +634,74 @@ def paired_comparisons(
   return out
 
 
+def stage_funnel(
+  records: Iterable[Mapping[str, Any]], methods: Sequence[str], tasks: Sequence[str]
+) -> dict[str, dict[str, dict[str, Any]]]:
+  """Per task and method, the task's stages in order (the envs' subgoal_names, then "success") as
+  a funnel, pooled over the finished seeds whose reports have per-episode stages: "reached" (the
+  episodes that ever reached each) and "went_on" / "of" (of the episodes that reached the
+  previous stage, how many reached this one too; for the first stage, of all episodes). Says at
+  which stage a method loses its episodes: a low first count with a normal went_on later is a
+  reach problem, not a manipulation one. Tasks or methods without such reports are left out."""
+  out: dict[str, dict[str, dict[str, Any]]] = {}
+  for task in tasks:
+    for method in methods:
+      runs = [
+        r
+        for r in records
+        if r["method"] == method and r["task"] == task and r["status"] == "done" and r.get("episode_subgoals")
+      ]
+      runs = [
+        r for r in runs if all(len(v) == len(r["episode_success"]) for v in r["episode_subgoals"].values())
+      ]
+      if not runs:
+        continue
+      names = list(runs[0]["episode_subgoals"])
+      runs = [r for r in runs if list(r["episode_subgoals"]) == names]  # same stages, same order
+      columns = [[x for r in runs for x in r["episode_subgoals"][n]] for n in names]
+      columns.append([x for r in runs for x in r["episode_success"]])
+      episodes = len(columns[0])
+      previous, reached, went_on, of = [True] * episodes, [], [], []
+      for column in columns:
+        reached.append(sum(column))
+        went_on.append(sum(p and c for p, c in zip(previous, column)))
+        of.append(sum(previous))
+        previous = column
+      out.setdefault(task, {})[method] = {
+        "seeds": [r["seed"] for r in runs],
+        "episodes": episodes,
+        "stages": names + ["success"],
+        "reached": reached,
+        "went_on": went_on,
+        "of": of,
+      }
+  return out
+
+
+def format_funnel(
+  funnel: Mapping[str, Mapping[str, Mapping[str, Any]]], methods: Sequence[Method]
+) -> list[str]:
+  """Markdown lines of the stage_funnel tables (nothing without per-episode stages)."""
+  lines: list[str] = []
+  for task, by_method in funnel.items():
+    if not lines:
+      lines += [
+        "",
+        "Stage by stage, over the seeds with per-episode stages: of the episodes that reached the previous "
+        "stage (the first: of all episodes), how many reached this one too.",
+      ]
+    stages = next(iter(by_method.values()))["stages"]
+    lines += ["", f"{task_label(task)}:", "", "| Method | seeds | " + " | ".join(stages) + " |"]
+    lines.append("|---|---|" + "---:|" * len(stages))
+    for m in methods:
+      f = by_method.get(m.name)
+      if f is None or f["stages"] != stages:
+        continue
+      cells = [f"{w}/{o} ({100 * w / o:.0f}%)" if o else f"{w}/0" for w, o in zip(f["went_on"], f["of"])]
+      lines.append(f"| {m.label} | {', '.join(map(str, f['seeds']))} | " + " | ".join(cells) + " |")
+  return lines
+
+
 def format_paired(pairs: Sequence[Mapping[str, Any]], methods: Sequence[Method]) -> list[str]:
   """Markdown lines of the paired_comparisons table (nothing without pairs)."""
   if not pairs:
@@ -678,9 +746,11 @@ def format_markdown(
   seeds: Sequence[int],
   episodes: Sequence[int] = (),
   pairs: Sequence[Mapping[str, Any]] = (),
+  funnel: Mapping[str, Any] | None = None,
 ) -> str:
   """Table II of the paper: rows = methods, columns = tasks + Average, caption and footnotes;
-  the stage tables, and the paired table of `pairs` (paired_comparisons) where given."""
+  the stage tables, the stage funnel (stage_funnel) and the paired table of `pairs`
+  (paired_comparisons) where given."""
   cells, average = summary["cells"], summary["average"]
   names = [m.name for m in methods]
   episode_text = "/".join(str(e) for e in sorted(set(episodes))) or "?"
@@ -706,6 +776,7 @@ def format_markdown(
       row.append(f"**{pct:.1f}**" if best_avg is not None and pct == best_avg else f"{pct:.1f}")
     lines.append(f"| {method.label} | " + " | ".join(row) + " |")
   lines += format_subgoals(summary, methods, tasks)
+  lines += format_funnel(funnel or {}, methods)
   lines += format_paired(pairs, methods)
   variants = [m for m in methods if m.name not in METHODS]
   if variants:
@@ -915,7 +986,8 @@ def write_outputs(
   summary = aggregate(records, names, tasks)
   episodes = [r["episodes"] for r in records if r["status"] == "done" and r.get("episodes")]
   pairs = paired_comparisons(records, names, tasks)
-  table = format_markdown(summary, methods, tasks, seeds, episodes, pairs)
+  funnel = stage_funnel(records, names, tasks)
+  table = format_markdown(summary, methods, tasks, seeds, episodes, pairs, funnel)
   os.makedirs(workdir, exist_ok=True)
   with open(os.path.join(workdir, f"{name}.md"), "w", encoding="utf-8") as f:
     f.write(table)
@@ -932,6 +1004,7 @@ def write_outputs(
       "runs": records,
       "summary": summary,
       "paired": pairs,
+      "stage_funnel": funnel,
     },
   )
   return table

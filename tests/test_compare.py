@@ -463,6 +463,28 @@ def test_paired_stages_count_episodes_by_hand(tmp_path, capsys):
   ]
   lines = compare.format_paired([pair], methods)
   assert lines[-1] == "| no_aux | Poke Cube | cube_pushed_2cm | 1 | 3 | 1 | 0.625 |"
+  # The funnel: volumedp pools both seeds (6 episodes): pushed 2 of 6, halfway 1 of those 2, success 1
+  # of that 1. no_aux's seed 1 lacks cube_halfway, so only seed 0: pushed 3/4, halfway 1/3, success 0/1.
+  funnel = compare.stage_funnel(records, ["volumedp", "no_aux"], ["poke_cube", "hook_cube"])
+  assert list(funnel) == ["poke_cube"]
+  assert funnel["poke_cube"]["volumedp"] == {
+    "seeds": [0, 1],
+    "episodes": 6,
+    "stages": ["cube_pushed_2cm", "cube_halfway", "success"],
+    "reached": [2, 1, 1],
+    "went_on": [2, 1, 1],
+    "of": [6, 2, 1],
+  }
+  assert funnel["poke_cube"]["no_aux"]["seeds"] == [0]
+  assert funnel["poke_cube"]["no_aux"]["went_on"] == [3, 1, 0] and funnel["poke_cube"]["no_aux"]["of"] == [
+    4,
+    3,
+    1,
+  ]
+  assert compare.format_funnel(funnel, methods)[-2:] == [
+    "| VolumeDP | 0, 1 | 2/6 (33%) | 1/2 (50%) | 1/1 (100%) |",
+    "| no_aux | 0 | 3/4 (75%) | 1/3 (33%) | 0/1 (0%) |",
+  ]
   # From reports on disk (evaluate's "subgoals_reached") through --summary_only to compare.md.
   for method, outcomes, pushed in (("volumedp", [0, 0, 0], [1, 0, 0]), ("no_aux", [0, 1, 0], [1, 1, 1])):
     report = tmp_path / f"runs/{method}/poke_cube/seed3/eval_final/poke_cube_{method}.json"
@@ -479,9 +501,11 @@ def test_paired_stages_count_episodes_by_hand(tmp_path, capsys):
     )
   argv = [f"--workdir={tmp_path}", "--summary_only", "--methods=volumedp,no_aux=model.tokens.aux_weight=0.0"]
   assert compare.main(argv) == 0
-  assert (
-    "| no_aux | Poke Cube | cube_pushed_2cm | 0 | 2 | 1 | 0.5 |\n" in (tmp_path / "compare.md").read_text()
-  )
+  text = (tmp_path / "compare.md").read_text()
+  assert "| no_aux | Poke Cube | cube_pushed_2cm | 0 | 2 | 1 | 0.5 |\n" in text
+  assert "| no_aux | 3 | 3/3 (100%) | 1/3 (33%) |\n" in text  # pushed in all 3, success in 1 of them
+  saved = json.loads((tmp_path / "compare.json").read_text())
+  assert saved["stage_funnel"]["poke_cube"]["volumedp"]["reached"] == [1, 0]
   capsys.readouterr()
 
 

@@ -475,12 +475,8 @@ def test_paired_stages_count_episodes_by_hand(tmp_path, capsys):
     "went_on": [2, 1, 1],
     "of": [6, 2, 1],
   }
-  assert funnel["poke_cube"]["no_aux"]["seeds"] == [0]
-  assert funnel["poke_cube"]["no_aux"]["went_on"] == [3, 1, 0] and funnel["poke_cube"]["no_aux"]["of"] == [
-    4,
-    3,
-    1,
-  ]
+  no_aux = funnel["poke_cube"]["no_aux"]
+  assert no_aux["seeds"] == [0] and no_aux["went_on"] == [3, 1, 0] and no_aux["of"] == [4, 3, 1]
   assert compare.format_funnel(funnel, methods)[-2:] == [
     "| VolumeDP | 0, 1 | 2/6 (33%) | 1/2 (50%) | 1/1 (100%) |",
     "| no_aux | 0 | 3/4 (75%) | 1/3 (33%) | 0/1 (0%) |",

@@ -110,6 +110,34 @@ def test_vocab_txt_fallback_tokenizes_like_tokenizer_json(tmp_path, reference):
   assert ids == reference["token_ids"]
 
 
+def test_vocab_txt_fallback_matches_tokenizer_json_on_special_tokens_and_odd_text(tmp_path):
+  # Sentences the fixture lacks: special tokens written in the text, accents, CJK, a
+  # character str.splitlines would split on, and one past max_length (truncated to 12).
+  sentences = [
+    "put the [MASK] in the [SEP] basket",
+    "Café naïve ÀÉÎ",
+    "把 红色 方块 放进 篮子",
+    "tab\tand\u2028line separator",
+    " ".join(["pick"] * 40),
+  ]
+  source = text.default_model_dir()
+  for name in ("vocab.txt", "tokenizer_config.json"):
+    (tmp_path / name).symlink_to(source / name)
+  fallback = text._load_tokenizer(tmp_path, max_length=12)
+  from_json = text._load_tokenizer(source, max_length=12)
+  fallback_ids = [e.ids for e in fallback.encode_batch(sentences)]
+  assert fallback_ids == [e.ids for e in from_json.encode_batch(sentences)]
+  mask_id = (source / "vocab.txt").read_text(encoding="utf-8").split("\n").index("[MASK]")
+  assert mask_id in fallback_ids[0]
+  assert len(fallback_ids[-1]) == 12 and fallback_ids[-1][0] == 101 and fallback_ids[-1][-1] == 102
+
+
+def test_vocab_txt_without_cls_is_rejected(tmp_path):
+  (tmp_path / "vocab.txt").write_text("[PAD]\n[UNK]\n[SEP]\nput\n")
+  with pytest.raises(ValueError, match=r"vocab.txt: no \[CLS\] token"):
+    text._load_tokenizer(tmp_path, max_length=8)
+
+
 # ----------------------------------------------------------------------------- tiny models
 
 VOCAB = [

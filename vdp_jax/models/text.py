@@ -591,30 +591,84 @@ def _read_pooling(path: pathlib.Path) -> str:
   return chosen[0]
 
 
+_BERT_SPECIAL_TOKENS = ("[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]")
+
+
 def _load_tokenizer(directory: pathlib.Path, max_length: int):
-  """tokenizer.json if present, else a BERT WordPiece tokenizer built from vocab.txt."""
+  """tokenizer.json if present, else a BERT WordPiece tokenizer built from vocab.txt.
+
+  Returns an object whose `encode_batch(texts)` gives encodings with `.ids`, unpadded and
+  truncated to `max_length` tokens (special tokens included). Works with both APIs of the
+  `tokenizers` package: before 1.0 a `Tokenizer` encodes and is configured by methods
+  (`no_padding`, `enable_truncation`); from 1.0 padding and truncation are attributes and
+  `Tokenizer.compile()` returns the `CompiledTokenizer` that encodes.
+  """
+  import tokenizers
+
   tokenizer_json = directory / "tokenizer.json"
   if tokenizer_json.is_file():
-    from tokenizers import Tokenizer
-
-    tokenizer = Tokenizer.from_file(str(tokenizer_json))
+    tokenizer = tokenizers.Tokenizer.from_file(str(tokenizer_json))
   elif (directory / "vocab.txt").is_file():
-    from tokenizers.implementations import BertWordPieceTokenizer
-
-    lowercase, strip_accents = True, None
-    tokenizer_config = directory / "tokenizer_config.json"
-    if tokenizer_config.is_file():
-      raw = _read_json(tokenizer_config)
-      lowercase = raw.get("do_lower_case", True)
-      strip_accents = raw.get("strip_accents")
-    tokenizer = BertWordPieceTokenizer(
-      str(directory / "vocab.txt"), lowercase=lowercase, strip_accents=strip_accents
-    )
+    tokenizer = _bert_wordpiece_tokenizer(directory)
   else:
     raise FileNotFoundError(f"text encoder directory {directory} has no tokenizer.json (or vocab.txt)")
   # tokenizer.json may carry its own fixed padding / truncation; ours are set per batch.
+  if hasattr(tokenizer, "compile"):  # tokenizers >= 1.0
+    tokenizer.padding = None
+    tokenizer.truncation = tokenizers.Truncation(max_length=max_length)
+    return tokenizer.compile()
   tokenizer.no_padding()
   tokenizer.enable_truncation(max_length)
+  return tokenizer
+
+
+def _bert_wordpiece_tokenizer(directory: pathlib.Path):
+  """What BertWordPieceTokenizer (gone from tokenizers 1.0) built: WordPiece over vocab.txt
+  (one token per line, id = line number), BERT normalizer and pre-tokenizer, and
+  [CLS] A [SEP] around every text. do_lower_case / strip_accents come from
+  tokenizer_config.json when present."""
+  import tokenizers
+  from tokenizers import models, normalizers, pre_tokenizers, processors
+
+  vocab_path = directory / "vocab.txt"
+  # As tokenizers' WordPiece.from_file reads it: split on "\n" only (BERT vocabularies hold
+  # characters that str.splitlines would split on), trailing whitespace trimmed, id = line
+  # index, a repeated token keeps its last line.
+  lines = vocab_path.read_text(encoding="utf-8").split("\n")
+  if lines and lines[-1] == "":
+    lines.pop()
+  vocab = {line.rstrip(): index for index, line in enumerate(lines)}
+  missing = [t for t in ("[UNK]", "[CLS]", "[SEP]") if t not in vocab]
+  if missing:
+    raise ValueError(f"{vocab_path}: no {', '.join(missing)} token; a BERT vocabulary needs them")
+  lowercase, strip_accents = True, None
+  tokenizer_config = directory / "tokenizer_config.json"
+  if tokenizer_config.is_file():
+    raw = _read_json(tokenizer_config)
+    lowercase = raw.get("do_lower_case", True)
+    strip_accents = raw.get("strip_accents")
+
+  tokenizer = tokenizers.Tokenizer(models.WordPiece(vocab, unk_token="[UNK]"))
+  tokenizer.normalizer = normalizers.BertNormalizer(
+    clean_text=True, handle_chinese_chars=True, strip_accents=strip_accents, lowercase=lowercase
+  )
+  tokenizer.pre_tokenizer = pre_tokenizers.BertPreTokenizer()
+  cls_id, sep_id = vocab["[CLS]"], vocab["[SEP]"]
+  if hasattr(processors, "BertProcessing"):  # tokenizers < 1.0
+    tokenizer.post_processor = processors.BertProcessing(("[SEP]", sep_id), ("[CLS]", cls_id))
+  else:
+    tokenizer.post_processor = processors.TemplateProcessing(
+      single=[{"ids": [cls_id], "type_id": 0}, {"seq": "A", "type_id": 0}, {"ids": [sep_id], "type_id": 0}],
+      pair=[
+        {"ids": [cls_id], "type_id": 0},
+        {"seq": "A", "type_id": 0},
+        {"ids": [sep_id], "type_id": 0},
+        {"seq": "B", "type_id": 1},
+        {"ids": [sep_id], "type_id": 1},
+      ],
+    )
+  # Written in a text, "[CLS]" etc. stay one token, as in the tokenizer.json of BERT models.
+  tokenizer.add_special_tokens([t for t in _BERT_SPECIAL_TOKENS if t in vocab])
   return tokenizer
 
 

@@ -7,7 +7,9 @@ JIT compiles of MJX on CPU are slow, so each task compiles one batched reset and
 expert rollout (small images, batch 2) in a module-scoped fixture that all tests reuse.
 """
 
+import dataclasses
 import os
+import re
 
 # MuJoCo picks its OpenGL backend at import; headless machines have EGL (Mesa) if any.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -383,3 +385,70 @@ def test_brax_training_wrappers_trace():
   nxt = jax.eval_shape(wrapped.step, state, jax.ShapeDtypeStruct((2, 7), jnp.float32))
   assert nxt.obs["state"].shape == (2, 8) and nxt.info["truncation"].shape == (2,)
   assert env.action_size == 7 and env.observation_size["state"] == (8,)
+
+
+def test_perturbation_parse_and_changed_fields():
+  p = perturb.Perturbation.parse(
+    " camera_rot=0.087, layout_shift=0.02:-0.01,stale_calibration=true,table_rgb=1:0:0"
+  )
+  assert p == perturb.Perturbation(
+    camera_rot=0.087, layout_shift=(0.02, -0.01), stale_calibration=True, table_rgb=(1.0, 0.0, 0.0)
+  )
+  assert p.changed() == {
+    "camera_rot": 0.087,
+    "table_rgb": [1.0, 0.0, 0.0],
+    "layout_shift": [0.02, -0.01],
+    "stale_calibration": True,
+  }
+  assert perturb.Perturbation.parse("") == perturb.Perturbation() and perturb.Perturbation().changed() == {}
+  for spec, message in (
+    ("camera_tilt=0.1", "field one of"),
+    ("camera_rot", "field one of"),
+    ("camera_rot=0.1,camera_rot=0.2", "camera_rot given twice"),
+    ("camera_rot=abc", "camera_rot='abc' is not a float"),
+    ("stale_calibration=yes", "is not a bool"),
+    ("layout_shift=0.1", "layout_shift takes 2 values"),
+    ("image_noise=-0.1", "magnitudes must be >= 0"),
+  ):
+    with pytest.raises(ValueError, match=re.escape(message)):
+      perturb.Perturbation.parse(spec)
+
+
+def test_stale_calibration_moves_the_image_but_not_the_reported_pose():
+  """A moved camera with stale calibration: the image is rendered from the moved camera, the
+  observation's extrinsics are the unmoved camera's (with calibration, the moved one's)."""
+  moved = perturb.Perturbation(camera_rot=0.1, camera_pos=0.03, stale_calibration=True)
+  env = envs.make("poke_cube", image_hw=HW, perturbation=moved)
+  state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+  data, info = state.pipeline_state, state.info
+
+  @jax.jit
+  def views(data, info):
+    nominal_info = {**info, "cam_delta": jnp.broadcast_to(jnp.eye(4), info["cam_delta"].shape)}
+    return (
+      env.camera_extrinsics(data, info),
+      env.camera_extrinsics(data, info, perturbed=False),
+      env.render(data, info)[0],
+      env.render(data, nominal_info)[0],
+    )
+
+  true_pose, old_pose, moved_rgb, nominal_rgb = views(data, info)
+  for c, cam in enumerate(env.camera_names):
+    np.testing.assert_allclose(state.obs[f"extrinsics_{cam}"], old_pose[c], atol=1e-6)
+    # The true pose is the old one moved by the sampled rigid offset (up to 3 cm, 0.1 rad).
+    np.testing.assert_allclose(true_pose[c], info["cam_delta"][c] @ old_pose[c], atol=1e-5)
+    assert 1e-3 < np.abs(np.asarray(true_pose[c] - old_pose[c])).max() < 0.2
+    np.testing.assert_array_equal(state.obs[f"image_{cam}"], render.to_uint8(moved_rgb[c]))
+    assert (
+      np.abs(
+        np.asarray(render.to_uint8(nominal_rgb[c]), int) - np.asarray(state.obs[f"image_{cam}"], int)
+      ).mean()
+      > 2
+    )
+  calibrated = envs.make(
+    "poke_cube", image_hw=HW, perturbation=dataclasses.replace(moved, stale_calibration=False)
+  )
+  obs, _ = jax.jit(calibrated._observe)(data, info)
+  for c, cam in enumerate(env.camera_names):
+    np.testing.assert_allclose(obs[f"extrinsics_{cam}"], true_pose[c], atol=1e-6)
+    np.testing.assert_array_equal(obs[f"image_{cam}"], state.obs[f"image_{cam}"])

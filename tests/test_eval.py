@@ -188,6 +188,25 @@ def test_evaluate_serves_a_checkpoint_beside_the_random_baseline(tmp_path, capsy
     )
     assert (out / f"poke_cube_{name}.gif").stat().st_size > 0
   assert (out / "summary.png").stat().st_size > 0
+  # --perturb: the same checkpoint and resets seen through a moved camera whose calibration is
+  # stale; the report names the perturbation and the rollout frames differ from the nominal ones.
+  import imageio.v3 as iio
+
+  perturbed = tmp_path / "eval_camera"
+  spec = "camera_rot=0.1,camera_pos=0.03,stale_calibration=true"
+  assert evaluate.main(
+    args[:2] + ["--episodes=2", "--episode_length=6", f"--perturb={spec}", "--out", str(perturbed)]
+  ) in (0, 1)
+  report = json.loads((perturbed / "poke_cube_volumedp.json").read_text())
+  assert report["perturbation"] == {"camera_pos": 0.03, "camera_rot": 0.1, "stale_calibration": True}
+  assert json.loads((out / "poke_cube_volumedp.json").read_text())["perturbation"] == {}
+  nominal_frames = iio.imread(out / "poke_cube_volumedp.gif", index=None)
+  perturbed_frames = iio.imread(perturbed / "poke_cube_volumedp.gif", index=None)
+  assert nominal_frames.shape == perturbed_frames.shape
+  assert np.abs(nominal_frames[0].astype(int) - perturbed_frames[0].astype(int)).mean() > 5
+  with pytest.raises(SystemExit):
+    evaluate.main(args[:2] + ["--perturb=camera_tilt=0.1"])
+  assert "--perturb: perturbation 'camera_tilt=0.1'" in capsys.readouterr().err
   # --token_focus on the same checkpoint: the real policy's token weights on expert states.
   assert evaluate.main(args + ["--token_focus", "--name=tiny", "--out", str(out)]) == 0
   assert "token weight within 8 cm" in capsys.readouterr().out

@@ -11,10 +11,15 @@ them. ``--policy=module:function`` imports ``function(env, config) -> (policy, p
 language_embedding (D,))`` for any object with ``sample_actions``. ``--baselines=random,expert``
 runs those through the same rollout program on the same reset seeds, so the numbers compare.
 
+``--perturb=camera_rot=0.087,image_noise=0.05`` evaluates under a robustness perturbation
+(`vdp_jax.envs.Perturbation`, LIBERO-Plus style) drawn per episode on top of the same resets;
+launch/robustness.py runs a suite of them over trained runs.
+
 Writes ``<out>/<task>_<policy>.json`` (success rate with a 95% Wilson interval, episode
 lengths, the fraction of episodes that reached each of the task's intermediate stages,
-``subgoal_rates``; per episode, ``success`` and ``subgoals_reached``), ``<task>_<policy>.gif`` (a
-few rollouts) and ``summary.png`` (all policies). Exit status 2 if any episode had non-finite
+``subgoal_rates``; per episode, ``success`` and ``subgoals_reached``; the ``perturbation``'s
+changed fields, {} when nominal), ``<task>_<policy>.gif`` (a few rollouts) and ``summary.png``
+(all policies). Exit status 2 if any episode had non-finite
 physics (reported as an error, not counted as a failure); 1 if ``--require_better_than=<baseline>``
 and the policy's success rate is not above it.
 
@@ -88,6 +93,7 @@ def load_checkpoint_policy(directory: str, args: argparse.Namespace):
     wrist_camera=config.model.num_cameras > 1,
     episode_length=args.episode_length,
     depth=rollout.needs_depth(policy),  # GT-depth ablation: the policy reads observation['depth']
+    perturbation=envs.Perturbation.parse(args.perturb),
   )
   eval_config = rollout.EvalConfig(
     num_episodes=args.episodes,
@@ -111,6 +117,7 @@ def run_policies(env, named_policies, config: rollout.EvalConfig, text, out_dir:
     t0 = time.time()
     results = run(params, text)
     report = rollout.summarize(env, results, config, name)
+    report["perturbation"] = env.config.perturbation.changed()
     report["seconds"] = time.time() - t0
     reports.append(report)
     if out_dir:
@@ -163,6 +170,12 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("--episode_length", type=int, default=None, help="control steps (default: the task's)")
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument(
+    "--perturb",
+    default="",
+    help="robustness perturbation, field=value,... of vdp_jax.envs.Perturbation (e.g. "
+    "camera_rot=0.087,camera_pos=0.02; stale_calibration=true); default: the nominal task",
+  )
+  parser.add_argument(
     "--name",
     default=None,
     help="the checkpoint policy's name in reports and file names (default: its config.model.method)",
@@ -179,6 +192,10 @@ def main(argv: list[str] | None = None) -> int:
     "--require_better_than", default=None, help="exit 1 unless the policy beats this baseline's success rate"
   )
   args = parser.parse_args(argv)
+  try:
+    envs.Perturbation.parse(args.perturb)
+  except ValueError as err:
+    parser.error(f"--perturb: {err}")
   baselines = [b for b in args.baselines.split(",") if b]
   for b in baselines + ([args.require_better_than] if args.require_better_than else []):
     if b not in ("expert", "random"):
@@ -204,7 +221,12 @@ def main(argv: list[str] | None = None) -> int:
       seed=args.seed,
     )
     size = args.image_size or 128
-    env = envs.make(args.task or "poke_cube", image_hw=(size, size), episode_length=args.episode_length)
+    env = envs.make(
+      args.task or "poke_cube",
+      image_hw=(size, size),
+      episode_length=args.episode_length,
+      perturbation=envs.Perturbation.parse(args.perturb),
+    )
     policy, params, text = build_policy(args.policy, env, config, 384)
     named = [(args.policy.replace(":", "_").replace(".", "_"), policy, params)]
   named += [(b, build_policy(b, env, config, int(np.shape(text)[-1]))[0], None) for b in baselines]

@@ -372,10 +372,10 @@ class TabletopEnv(brax_base.Env, abc.ABC):
       [data.site_xpos[self.eef_site], rotations.quat_to_axis_angle(quat), data.qpos[self.finger_qadr]]
     ).astype(jnp.float32)
 
-  def camera_extrinsics(self, data: mjx.Data, info: dict[str, Any]) -> jax.Array:
-    """(Ncam, 4, 4) world -> camera (OpenCV), including the perturbation offsets."""
-    mats = [render.extrinsics(data.cam_xpos[i], data.cam_xmat[i]) for i in self.camera_ids]
-    return jnp.einsum("cij,cjk->cik", info["cam_delta"], jnp.stack(mats))
+  def camera_extrinsics(self, data: mjx.Data, info: dict[str, Any], perturbed: bool = True) -> jax.Array:
+    """(Ncam, 4, 4) world -> camera (OpenCV), with the perturbation offsets unless not `perturbed`."""
+    mats = jnp.stack([render.extrinsics(data.cam_xpos[i], data.cam_xmat[i]) for i in self.camera_ids])
+    return jnp.einsum("cij,cjk->cik", info["cam_delta"], mats) if perturbed else mats
 
   def render(self, data: mjx.Data, info: dict[str, Any]):
     """RGB float (Ncam, H, W, 3) in [0, 1], depth (Ncam, H, W), geom ids (Ncam, H, W)."""
@@ -407,7 +407,8 @@ class TabletopEnv(brax_base.Env, abc.ABC):
       k_noise, k_next = jax.random.split(info["rng"])
       info = {**info, "rng": k_next}
       rgb = rgb + noise_std * jax.random.normal(k_noise, rgb.shape)
-    extr = self.camera_extrinsics(data, info)
+    # The pose the policy is told: the perturbed camera's, unless its calibration is stale.
+    extr = self.camera_extrinsics(data, info, perturbed=not self.config.perturbation.stale_calibration)
     for c, name in enumerate(self.camera_names):
       obs[f"image_{name}"] = render.to_uint8(rgb[c])
       obs[f"intrinsics_{name}"] = jnp.asarray(self.intrinsics[c])

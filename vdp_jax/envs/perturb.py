@@ -32,6 +32,9 @@ class Perturbation:
     image_noise: std of Gaussian pixel noise (colour units), per frame.
     layout_shift: fixed (dx, dy) shift of every object's sampled position (m).
     layout_noise: extra uniform noise per axis on object x, y positions (m).
+    stale_calibration: observations carry the cameras' unperturbed extrinsics while the images
+      come from the perturbed cameras (a camera that moved after calibration). False: the
+      policy is told the true, perturbed poses.
   """
 
   camera_pos: float = 0.0
@@ -45,6 +48,7 @@ class Perturbation:
   image_noise: float = 0.0
   layout_shift: tuple[float, float] = (0.0, 0.0)
   layout_noise: float = 0.0
+  stale_calibration: bool = False
 
   @classmethod
   def from_dict(cls, values: dict) -> "Perturbation":
@@ -54,6 +58,51 @@ class Perturbation:
       raise ValueError(f"perturbation: unknown field(s) {unknown}; known: {sorted(names)}")
     fixed = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
     return cls(**fixed)
+
+  @classmethod
+  def parse(cls, spec: str) -> "Perturbation":
+    """From ``"camera_rot=0.087,layout_shift=0.02:0,stale_calibration=true"``: comma-separated
+    ``field=value``; tuples as ``a:b[:c]``; booleans true / false; "" is the nominal task."""
+    kinds = {f.name: f.type for f in dataclasses.fields(cls)}
+    values = {}
+    for item in filter(None, (part.strip() for part in spec.split(","))):
+      name, sep, text = item.partition("=")
+      name = name.strip()
+      if not sep or name not in kinds:
+        raise ValueError(
+          f"perturbation {spec!r}: expected field=value items with field one of {sorted(kinds)}, got {item!r}"
+        )
+      if name in values:
+        raise ValueError(f"perturbation {spec!r}: {name} given twice")
+      text = text.strip()
+      try:
+        if "bool" in str(kinds[name]):
+          if text.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(text)
+          values[name] = text.lower() in ("true", "1")
+        elif "tuple" in str(kinds[name]):
+          values[name] = tuple(float(v) for v in text.split(":"))
+        else:
+          values[name] = float(text)
+      except ValueError:
+        raise ValueError(f"perturbation {spec!r}: {name}={text!r} is not a {kinds[name]}") from None
+    lengths = {"layout_shift": 2, "table_rgb": 3}
+    for name, length in lengths.items():
+      if name in values and len(values[name]) != length:
+        raise ValueError(f"perturbation {spec!r}: {name} takes {length} values a:b{':c' * (length == 3)}")
+    negative = [k for k, v in values.items() if isinstance(v, float) and v < 0]
+    if negative:
+      raise ValueError(f"perturbation {spec!r}: magnitudes must be >= 0, got {negative} < 0")
+    return cls(**values)
+
+  def changed(self) -> dict:
+    """The fields that differ from the nominal task, JSON-ready ({} when nominal)."""
+    nominal = type(self)()
+    return {
+      f.name: list(v) if isinstance(v, tuple) else v
+      for f in dataclasses.fields(self)
+      if (v := getattr(self, f.name)) != getattr(nominal, f.name)
+    }
 
 
 def camera_deltas(rng: jax.Array, p: Perturbation, num_cameras: int) -> jax.Array:

@@ -1,0 +1,490 @@
+r"""Trained runs x perturbations: closed-loop success under distribution shift, in the form of the
+paper's LIBERO-Plus table (Table III, Sec. IV-C).
+
+    python launch/robustness.py --workdir=runs/compare --tasks=place_sphere --seeds=0,1 \
+        --methods=dit_block_policy,dp_small,vdp_12
+    python launch/robustness.py ... --level='tilt10=camera_rot=0.17' --level='dark=light_scale=0.6'
+    python launch/robustness.py --workdir=runs/compare --tasks=place_sphere --seeds=0,1 \
+        --methods=dit_block_policy,dp_small,vdp_12 --summary_only
+
+The runs are launch/compare.py's: `<workdir>/runs/<method>/<task>/seed<k>/` with its
+compare_point.json and the checkpoint at its total_steps. Every run is evaluated once per level
+(python -m vdp_jax.evaluate --perturb=SPEC) on the reset seeds of its nominal evaluation
+(1000 + k, the same for every method), so each perturbed episode starts from the layout of the
+nominal episode with the same index and the two can be paired. The nominal level reuses the
+run's eval_final report when it has the same number of episodes (CPU evaluation is
+deterministic given checkpoint and seed).
+
+--level NAME=SPEC (repeatable) replaces the default suite; SPEC is field=value,... of
+vdp_jax.envs.Perturbation. The default suite follows LIBERO-Plus's dimensions that a fixed-scene
+MJX task can vary (language and background textures it cannot):
+
+    camera        camera_rot=0.087,camera_pos=0.02   5 degrees per axis (the paper's real-robot
+                                                     view test) and 2 cm, every camera; the
+                                                     policy is told the moved cameras' poses
+    camera_stale  the same, stale_calibration=true   ... and is told the old poses
+    robot_init    robot_init=0.03                    3 cm more initial TCP noise per axis
+    light         light_dir=0.5,light_scale=0.5      key light tilted up to 0.5 rad, intensity x(0.5-1.5)
+    table         table_color=0.3                    table colour, each channel +-0.3
+    noise         image_noise=0.05                   Gaussian pixel noise, std 0.05 (of 1)
+    layout        layout_noise=0.03                  every object shifted up to 3 cm per axis
+
+Outputs (restartable: a re-run skips every finished evaluation, and refuses one whose report was
+made with another perturbation or episode count, naming it):
+    runs/<method>/<task>/seed<k>/robustness/<level>/<task>_<method>.json (+ .gif: a few rollouts)
+    <summary_name>.md    per task: success (%) per method and level, mean ± std over seeds, and
+                         the mean over the perturbed levels; then, per method, the episodes each
+                         level loses and gains against nominal with the exact sign-test p
+    <summary_name>.json  every record, the tables' numbers, the levels
+    <summary_name>.png   grouped bars per task (levels x methods), one dot per seed
+
+SIGTERM stops the running evaluation and the loop; the same command resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import shlex
+import signal
+import statistics
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+for _path in (ROOT, os.path.dirname(os.path.abspath(__file__))):
+  if _path not in sys.path:
+    sys.path.insert(0, _path)
+
+import compare
+
+from vdp_jax.envs.perturb import Perturbation
+
+NOMINAL = "nominal"
+DEFAULT_LEVELS = (
+  ("camera", "camera_rot=0.087,camera_pos=0.02"),
+  ("camera_stale", "camera_rot=0.087,camera_pos=0.02,stale_calibration=true"),
+  ("robot_init", "robot_init=0.03"),
+  ("light", "light_dir=0.5,light_scale=0.5"),
+  ("table", "table_color=0.3"),
+  ("noise", "image_noise=0.05"),
+  ("layout", "layout_noise=0.03"),
+)
+
+
+@dataclass(frozen=True)
+class Level:
+  """One column: its name and the perturbation (`Perturbation.parse` text; "" is nominal)."""
+
+  name: str
+  spec: str
+
+  @property
+  def perturbation(self) -> dict[str, Any]:
+    return Perturbation.parse(self.spec).changed()
+
+
+def parse_level(text: str) -> Level:
+  name, sep, spec = text.partition("=")
+  name = name.strip()
+  if not sep or not compare.NAME_RE.fullmatch(name):
+    raise ValueError(
+      f"--level {text!r}: expected NAME=SPEC with NAME letters, digits, _ and - (starting with a "
+      "letter) and SPEC field=value,... of vdp_jax.envs.Perturbation"
+    )
+  level = Level(name, spec.strip())
+  if name == NOMINAL and level.perturbation:
+    raise ValueError(f"--level {text!r}: '{NOMINAL}' is the unperturbed level; name this one otherwise")
+  if name != NOMINAL and not level.perturbation:
+    raise ValueError(f"--level {text!r}: SPEC changes nothing; the nominal level is always included")
+  return level
+
+
+def parse_levels(texts: Sequence[str]) -> list[Level]:
+  """The nominal level first, then --level items (default: DEFAULT_LEVELS)."""
+  levels = [parse_level(t) for t in texts] if texts else [Level(n, s) for n, s in DEFAULT_LEVELS]
+  levels = [lv for lv in levels if lv.name != NOMINAL]
+  names = [lv.name for lv in levels]
+  repeated = sorted({n for n in names if names.count(n) > 1})
+  if repeated:
+    raise ValueError(f"--level: names {repeated} given more than once")
+  return [Level(NOMINAL, ""), *levels]
+
+
+def parse_names(text: str) -> list[str]:
+  names = [n.strip() for n in text.split(",") if n.strip()]
+  bad = [n for n in names if not compare.NAME_RE.fullmatch(n)]
+  if not names or bad:
+    raise ValueError(f"--methods {text!r}: expected a comma list of run names (compare.py's methods)")
+  return list(dict.fromkeys(names))
+
+
+# ----------------------------------------------------------------------------- plan
+def _replace_flag(argv: Sequence[str], flag: str, value: Any) -> list[str]:
+  """argv with `--flag=value` replacing any `--flag=...` (appended when absent)."""
+  kept = [a for a in argv if not a.startswith(f"--{flag}=")]
+  return [*kept, f"--{flag}={value}"]
+
+
+def build_points(
+  workdir: str,
+  methods: Sequence[str],
+  tasks: Sequence[str],
+  seeds: Sequence[int],
+  levels: Sequence[Level],
+  episodes: int | None = None,
+) -> list[dict[str, Any]]:
+  """One point per (task, method, seed, level): its report path, the evaluate argv, and the
+  nominal eval_final report it may reuse. Raises, naming the directory, for a run that
+  launch/compare.py never planned; a run not trained yet gives points with `missing_checkpoint`."""
+  points = []
+  for task in tasks:
+    for method in methods:
+      for seed in seeds:
+        directory = compare.run_dir(workdir, method, task, seed)
+        run_point = compare._read_json(os.path.join(directory, "compare_point.json"))
+        if run_point is None or "eval_argv" not in run_point:
+          raise FileNotFoundError(
+            f"{directory}: no compare_point.json; train and evaluate it with launch/compare.py first"
+          )
+        run_episodes = next(
+          (int(a.split("=", 1)[1]) for a in run_point["eval_argv"] if a.startswith("--episodes=")), None
+        )
+        n = episodes or run_episodes
+        checkpoint = compare.final_checkpoint(run_point)
+        for level in levels:
+          out = os.path.join(directory, "robustness", level.name)
+          argv = _replace_flag(run_point["eval_argv"], "out", out)
+          argv = _replace_flag(argv, "episodes", n)
+          if level.spec:
+            argv = _replace_flag(argv, "perturb", level.spec)
+          points.append(
+            {
+              "method": method,
+              "task": task,
+              "seed": seed,
+              "level": level.name,
+              "perturbation": level.perturbation,
+              "episodes": n,
+              "run_dir": directory,
+              "report": os.path.join(out, f"{task}_{method}.json"),
+              "reuse": compare.report_path(directory, task, method) if not level.spec else None,
+              "missing_checkpoint": None if os.path.isdir(checkpoint) else checkpoint,
+              "eval_argv": argv,
+            }
+          )
+  return points
+
+
+def finished_report(point: Mapping[str, Any]) -> tuple[str | None, dict | None]:
+  """(path, report) of the point's finished evaluation, or (None, None). Raises, naming the file,
+  when the report there was made with another perturbation or episode count."""
+  for path in (point["report"], point["reuse"]):
+    report = compare._read_json(path) if path and os.path.exists(path) else None
+    if report is None:
+      continue
+    if path == point["reuse"] and len(report.get("success", [])) != point["episodes"]:
+      continue  # eval_final with another episode count: evaluate the nominal level anew
+    made_with = report.get("perturbation", {})
+    if made_with != point["perturbation"] or len(report.get("success", [])) != point["episodes"]:
+      raise ValueError(
+        f"{path}: made with perturbation {made_with} and {len(report.get('success', []))} episodes, "
+        f"but level {point['level']!r} asks for {point['perturbation']} and {point['episodes']}; "
+        "delete it or name the level differently"
+      )
+    return path, report
+  return None, None
+
+
+def read_point(point: Mapping[str, Any]) -> dict[str, Any]:
+  """The record of one point: status done | pending | failed, and its per-episode outcomes."""
+  record = {k: point[k] for k in ("method", "task", "seed", "level", "perturbation", "episodes")}
+  path, report = finished_report(point)
+  if report is None:
+    failed = compare._read_json(point["report"] + ".failed")
+    status = "failed" if failed else "pending"
+    return {
+      **record,
+      "status": status,
+      "reason": (failed or {}).get("reason", point["missing_checkpoint"] or ""),
+    }
+  rate = report.get("success_rate")
+  if not isinstance(rate, (int, float)) or not math.isfinite(rate):
+    return {**record, "status": "failed", "reason": f"{path}: no valid episodes (success_rate {rate})"}
+  return {
+    **record,
+    "status": "done",
+    "report": path,
+    "success_rate": float(rate),
+    "episode_success": [bool(x) for x in report.get("success", [])],
+    "subgoal_rates": dict(report.get("subgoal_rates", {})),
+    "errors": list(report.get("errors", [])),
+    "eval_seed": report.get("seed"),
+  }
+
+
+def run_points(points: Sequence[dict[str, Any]], runner: compare.Runner, log=print) -> list[dict[str, Any]]:
+  """Evaluates every point without a finished report; returns all records."""
+  records = []
+  for i, point in enumerate(points):
+    head = (
+      f"[{i + 1}/{len(points)}] {point['method']} / {point['task']} / seed {point['seed']} / {point['level']}"
+    )
+    record = read_point(point)
+    if record["status"] == "done":
+      log(f"{head}: done ({100 * record['success_rate']:.1f}%)")
+    elif point["missing_checkpoint"]:
+      log(f"{head}: skipped, no checkpoint {point['missing_checkpoint']} (train it with launch/compare.py)")
+    else:
+      log(f"{head}: evaluate {shlex.join(point['eval_argv'][1:])}")
+      t0 = time.time()
+      out = os.path.dirname(point["report"])
+      rc = runner(point["eval_argv"], os.path.join(out, "eval.log"))
+      compare._raise_if_stopped()
+      if not os.path.exists(point["report"]):
+        reason = f"vdp_jax.evaluate exited with status {rc} and wrote no report (see {out}/eval.log)"
+        compare._write_json(point["report"] + ".failed", {"reason": reason})
+        log(f"  FAILED: {reason}")
+      else:
+        if os.path.exists(point["report"] + ".failed"):
+          os.remove(point["report"] + ".failed")
+      record = read_point(point)
+      if record["status"] == "done":
+        log(f"  {100 * record['success_rate']:.1f}% in {time.time() - t0:.0f}s")
+    records.append(record)
+  return records
+
+
+# ----------------------------------------------------------------------------- summary
+def summarize(
+  records: Sequence[Mapping[str, Any]], methods: Sequence[str], tasks: Sequence[str], levels: Sequence[Level]
+) -> dict[str, Any]:
+  """Per task, method and level: finished seeds' rates, mean and sample std (fractions); the mean
+  over perturbed levels (where every perturbed level has a mean); and per perturbed level the
+  episodes, pooled over the seeds finished at both levels, that succeed only nominally (`lost`) or
+  only perturbed (`gained`), with the sign-test p of those."""
+  by_key = {(r["task"], r["method"], r["seed"], r["level"]): r for r in records}
+  seeds = sorted({r["seed"] for r in records})
+  cells: dict[str, Any] = {}
+  for task in tasks:
+    cells[task] = {}
+    for method in methods:
+      row = {}
+      for level in levels:
+        done = [
+          by_key[k]
+          for s in seeds
+          if (k := (task, method, s, level.name)) in by_key and by_key[k]["status"] == "done"
+        ]
+        rates = [r["success_rate"] for r in done]
+        row[level.name] = {
+          "rates": rates,
+          "seeds": [r["seed"] for r in done],
+          "mean": statistics.fmean(rates) if rates else None,
+          "std": statistics.stdev(rates) if len(rates) > 1 else None,
+          "failed": sum(
+            1 for s in seeds if by_key.get((task, method, s, level.name), {}).get("status") == "failed"
+          ),
+        }
+        if level.name != NOMINAL:
+          counts = [0, 0, 0, 0]
+          for s in seeds:
+            nominal = by_key.get((task, method, s, NOMINAL), {})
+            shifted = by_key.get((task, method, s, level.name), {})
+            if nominal.get("status") == shifted.get("status") == "done":
+              compare._pair_counts(nominal["episode_success"], shifted["episode_success"], counts)
+          fields = compare._count_fields(counts)
+          row[level.name]["paired"] = {
+            "lost": fields["only_reference"],
+            "gained": fields["only_method"],
+            "both": fields["both"],
+            "neither": fields["neither"],
+            "p": fields["p"],
+          }
+      perturbed = [row[lv.name]["mean"] for lv in levels if lv.name != NOMINAL]
+      row["perturbed_mean"] = statistics.fmean(perturbed) if perturbed and None not in perturbed else None
+      cells[task][method] = row
+  return {"cells": cells, "seeds": seeds}
+
+
+def _cell(cell: Mapping[str, Any], best: float | None) -> str:
+  if cell["mean"] is None:
+    return "–" + (f" ({cell['failed']} failed)" if cell["failed"] else "")
+  pct = round(100 * cell["mean"], 1)
+  text = f"**{pct:.1f}**" if best is not None and pct == best else f"{pct:.1f}"
+  return text + (f" ± {100 * cell['std']:.1f}" if cell["std"] is not None else "")
+
+
+def format_markdown(
+  summary: Mapping[str, Any], methods: Sequence[str], tasks: Sequence[str], levels: Sequence[Level]
+) -> str:
+  lines = [
+    "# Robustness: success rate (%) under perturbation (the form of the paper's Table III)",
+    "",
+    f"Seeds {', '.join(map(str, summary['seeds']))}; mean ± sample std over the seeds that finished. "
+    "Levels (vdp_jax.envs.Perturbation):",
+    "",
+  ]
+  lines += [f"- `{lv.name}`: " + (f"`{lv.spec}`" if lv.spec else "the task as trained") for lv in levels]
+  for task in tasks:
+    rows = summary["cells"][task]
+    lines += ["", f"## {compare.task_label(task)}", ""]
+    lines.append("| Method | " + " | ".join(lv.name for lv in levels) + " | perturbed mean |")
+    lines.append("|---|" + "---:|" * (len(levels) + 1))
+    bests = {lv.name: compare._best(rows[m][lv.name]["mean"] for m in methods) for lv in levels}
+    best_mean = compare._best(rows[m]["perturbed_mean"] for m in methods)
+    for method in methods:
+      row = rows[method]
+      mean = row["perturbed_mean"]
+      mean_text = "–" if mean is None else _cell({"mean": mean, "std": None, "failed": 0}, best_mean)
+      cells = [_cell(row[lv.name], bests[lv.name]) for lv in levels]
+      lines.append(
+        f"| {compare.DISPLAY_NAMES.get(method, method)} | " + " | ".join(cells) + f" | {mean_text} |"
+      )
+    lines += [
+      "",
+      "Against nominal, the same resets (episodes pooled over seeds): lost / gained, sign-test p.",
+      "",
+      "| Method | " + " | ".join(lv.name for lv in levels[1:]) + " |",
+      "|---|" + "---:|" * (len(levels) - 1),
+    ]
+    for method in methods:
+      pairs = [rows[method][lv.name]["paired"] for lv in levels[1:]]
+      cells = [
+        f"{p['lost']} / {p['gained']}, p={p['p']:.2g}"
+        if p["lost"] + p["gained"] + p["both"] + p["neither"]
+        else "–"
+        for p in pairs
+      ]
+      lines.append(f"| {compare.DISPLAY_NAMES.get(method, method)} | " + " | ".join(cells) + " |")
+  return "\n".join(lines) + "\n"
+
+
+def plot_figure(
+  summary: Mapping[str, Any], methods: Sequence[str], tasks: Sequence[str], levels: Sequence[Level]
+):
+  """One panel per task: grouped bars (a group per level, a bar per method), std error bars, a
+  dot per finished seed. Returns the matplotlib figure (Agg backend)."""
+  import matplotlib  # pylint: disable=import-outside-toplevel
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+
+  width = 0.8 / max(1, len(methods))
+  fig, axes = plt.subplots(
+    len(tasks), 1, figsize=(max(6.0, 1.1 * len(levels) + 2), 3.2 * len(tasks)), squeeze=False
+  )
+  for ax, task in zip(axes[:, 0], tasks):
+    for i, method in enumerate(methods):
+      row = summary["cells"][task][method]
+      for j, level in enumerate(levels):
+        cell = row[level.name]
+        x = j + (i - (len(methods) - 1) / 2) * width
+        if cell["mean"] is not None:
+          ax.bar(
+            x,
+            100 * cell["mean"],
+            width,
+            yerr=None if cell["std"] is None else 100 * cell["std"],
+            capsize=2,
+            color=f"C{i % 10}",
+            label=compare.DISPLAY_NAMES.get(method, method) if j == 0 else "_",
+          )
+          ax.scatter([x] * len(cell["rates"]), [100 * r for r in cell["rates"]], s=7, color="black", zorder=3)
+    ax.set_xticks(range(len(levels)), [lv.name for lv in levels], rotation=20, fontsize=8)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(f"{compare.task_label(task)}: success under perturbation (dots: seeds)", fontsize=9)
+    ax.legend(fontsize=7)
+  fig.tight_layout()
+  return fig
+
+
+def write_outputs(
+  workdir: str,
+  records: list[dict[str, Any]],
+  methods: Sequence[str],
+  tasks: Sequence[str],
+  levels: Sequence[Level],
+  name: str = "robustness",
+  plot: bool = True,
+) -> str:
+  summary = summarize(records, methods, tasks, levels)
+  table = format_markdown(summary, methods, tasks, levels)
+  os.makedirs(workdir, exist_ok=True)
+  with open(os.path.join(workdir, f"{name}.md"), "w", encoding="utf-8") as f:
+    f.write(table)
+  compare._write_json(
+    os.path.join(workdir, f"{name}.json"),
+    {
+      "levels": [{"name": lv.name, "spec": lv.spec, "perturbation": lv.perturbation} for lv in levels],
+      "methods": list(methods),
+      "tasks": list(tasks),
+      "records": records,
+      "summary": summary,
+    },
+  )
+  if plot:
+    compare._save(plot_figure(summary, methods, tasks, levels), os.path.join(workdir, f"{name}.png"))
+  return table
+
+
+# ----------------------------------------------------------------------------- CLI
+def main(argv: Sequence[str] | None = None, runner: compare.Runner | None = None) -> int:
+  parser = argparse.ArgumentParser(
+    description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__
+  )
+  parser.add_argument("--workdir", required=True, help="launch/compare.py's workdir")
+  parser.add_argument("--methods", required=True, help="comma list of run names (compare.py's methods)")
+  parser.add_argument("--tasks", required=True, help="comma list of MJX tasks")
+  parser.add_argument("--seeds", required=True, help="comma list of training seeds")
+  parser.add_argument(
+    "--level", action="append", default=[], help="NAME=SPEC (repeatable; default: the suite)"
+  )
+  parser.add_argument("--episodes", type=int, default=None, help="per evaluation (default: the run's own)")
+  parser.add_argument("--summary_name", default="robustness", help="<workdir>/<name>.md/.json/.png")
+  parser.add_argument("--summary_only", action="store_true", help="the table and plot of what is finished")
+  parser.add_argument("--jax_cache", default=None, help="XLA compilation cache (default <workdir>/jax_cache)")
+  args = parser.parse_args(argv)
+  try:
+    methods = parse_names(args.methods)
+    tasks = compare.parse_tasks(args.tasks)
+    seeds = compare.parse_seeds(args.seeds)
+    levels = parse_levels(args.level)
+    if args.episodes is not None and args.episodes < 1:
+      raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    # Absolute: the evaluations run from the repository root, wherever this was called from.
+    args.workdir = os.path.abspath(args.workdir)
+    points = build_points(args.workdir, methods, tasks, seeds, levels, args.episodes)
+    finished = [read_point(p) for p in points]  # a report made otherwise fails here, before any run
+  except (ValueError, FileNotFoundError) as err:
+    parser.error(str(err))
+  if args.summary_only:
+    records = finished
+  else:
+    jax_cache = os.path.join(args.workdir, "jax_cache") if args.jax_cache is None else args.jax_cache
+    previous = signal.signal(signal.SIGTERM, compare._forward_signal)
+    try:
+      records = run_points(points, runner or compare.subprocess_runner(jax_cache))
+    except compare.Interrupted as stop:
+      print(f"{stop}; run the same command to resume", file=sys.stderr)
+      records = [read_point(p) for p in points]
+      write_outputs(args.workdir, records, methods, tasks, levels, args.summary_name, plot=False)
+      return 143
+    finally:
+      signal.signal(signal.SIGTERM, previous)
+  print(write_outputs(args.workdir, records, methods, tasks, levels, args.summary_name))
+  failed = [r for r in records if r["status"] == "failed"]
+  for r in failed:
+    print(
+      f"FAILED {r['method']} / {r['task']} / seed {r['seed']} / {r['level']}: {r['reason']}", file=sys.stderr
+    )
+  return 1 if failed else 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

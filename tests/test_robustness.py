@@ -1,0 +1,250 @@
+"""launch/robustness.py: the plan of evaluations per run and level, reuse of the nominal report,
+resuming, refusing reports made otherwise, and the tables counted by hand. The evaluations are
+played by a stand-in runner that writes the reports vdp_jax.evaluate would (the real evaluate
+--perturb path is tested in test_eval on a real checkpoint)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_spec = importlib.util.spec_from_file_location("robustness", os.path.join(ROOT, "launch", "robustness.py"))
+robustness = importlib.util.module_from_spec(_spec)
+sys.modules["robustness"] = robustness  # dataclasses look their module up while it executes
+_spec.loader.exec_module(robustness)
+compare = robustness.compare
+
+TASK = "poke_cube"
+METHODS = ("dp", "vdp")
+EPISODES = 4
+LEVELS = ["--level=camera=camera_rot=0.087,camera_pos=0.02", "--level=noise=image_noise=0.05"]
+# Per-episode outcomes by (method, seed, level): what the stand-in evaluate reports.
+OUTCOMES = {
+  ("dp", 0, "nominal"): [1, 1, 1, 0],
+  ("dp", 1, "nominal"): [1, 0, 1, 0],
+  ("dp", 0, "camera"): [0, 0, 1, 0],  # loses episodes 0, 1
+  ("dp", 1, "camera"): [0, 0, 0, 0],  # loses 0, 2
+  ("dp", 0, "noise"): [1, 1, 1, 1],  # gains episode 3
+  ("dp", 1, "noise"): [1, 0, 1, 0],
+  ("vdp", 0, "nominal"): [1, 0, 0, 0],
+  ("vdp", 1, "nominal"): [1, 1, 0, 0],
+  ("vdp", 0, "camera"): [1, 0, 0, 1],  # gains episode 3
+  ("vdp", 1, "camera"): [1, 1, 0, 0],
+  ("vdp", 0, "noise"): [0, 0, 0, 0],  # loses episode 0
+  ("vdp", 1, "noise"): [1, 1, 0, 0],
+}
+
+
+def _flag(argv, name):
+  return next((a.split("=", 1)[1] for a in argv if a.startswith(f"--{name}=")), None)
+
+
+def _report(method, seed, level, perturbation):
+  success = [bool(x) for x in OUTCOMES[(method, seed, level)]]
+  return {
+    "task": TASK,
+    "policy": method,
+    "episodes": len(success),
+    "success_rate": sum(success) / len(success),
+    "success": success,
+    "subgoal_rates": {},
+    "errors": [],
+    "seed": 1000 + seed,
+    "perturbation": perturbation,
+  }
+
+
+def _make_runs(workdir, seeds=(0, 1), with_eval_final=((0, "dp"), (0, "vdp"))):
+  """compare.py's run directories: compare_point.json, the final checkpoint, and eval_final
+  reports (old format, no "perturbation" key) for the (seed, method) pairs given."""
+  for method in METHODS:
+    for seed in seeds:
+      directory = compare.run_dir(str(workdir), method, TASK, seed)
+      os.makedirs(os.path.join(directory, "checkpoints", "10"))
+      eval_argv = [
+        "python",
+        "-m",
+        "vdp_jax.evaluate",
+        f"--checkpoint={directory}/checkpoints",
+        "--step=10",
+        f"--episodes={EPISODES}",
+        f"--seed={1000 + seed}",
+        f"--name={method}",
+        f"--out={directory}/eval_final",
+      ]
+      compare._write_json(
+        os.path.join(directory, "compare_point.json"),
+        {
+          "method": method,
+          "task": TASK,
+          "seed": seed,
+          "run_dir": directory,
+          "total_steps": 10,
+          "eval_argv": eval_argv,
+        },
+      )
+      if (seed, method) in with_eval_final:
+        report = _report(method, seed, "nominal", {})
+        del report["perturbation"]
+        compare._write_json(compare.report_path(directory, TASK, method), report)
+
+
+class StandIn:
+  """Plays vdp_jax.evaluate: writes <out>/<task>_<name>.json from OUTCOMES and the --perturb."""
+
+  def __init__(self, fail=()):
+    self.calls, self.fail = [], set(fail)
+
+  def __call__(self, argv, log_path):
+    self.calls.append(list(argv))
+    out, name, seed = _flag(argv, "out"), _flag(argv, "name"), int(_flag(argv, "seed")) - 1000
+    level = os.path.basename(out)
+    assert os.path.dirname(log_path) == out
+    if (name, seed, level) in self.fail:
+      return 1
+    spec = _flag(argv, "perturb") or ""
+    perturbation = robustness.Perturbation.parse(spec).changed()
+    assert int(_flag(argv, "episodes")) == EPISODES
+    compare._write_json(os.path.join(out, f"{TASK}_{name}.json"), _report(name, seed, level, perturbation))
+    return 0
+
+
+def _main(workdir, runner=None, *extra):
+  args = [f"--workdir={workdir}", "--methods=dp,vdp", f"--tasks={TASK}", "--seeds=0,1", *LEVELS, *extra]
+  return robustness.main(args, runner=runner)
+
+
+def test_runs_every_level_reuses_nominal_and_counts_by_hand(tmp_path, capsys):
+  _make_runs(tmp_path)
+  runner = StandIn()
+  assert _main(tmp_path, runner) == 0
+  # 2 methods x 2 seeds x 3 levels, less the two nominal seed-0 reports taken from eval_final.
+  assert len(runner.calls) == 10
+  evaluated = {(_flag(a, "name"), _flag(a, "seed"), os.path.basename(_flag(a, "out"))) for a in runner.calls}
+  assert ("dp", "1000", "nominal") not in evaluated and ("dp", "1001", "nominal") in evaluated
+  for argv in runner.calls:
+    level = os.path.basename(_flag(argv, "out"))
+    assert (
+      _flag(argv, "perturb")
+      == {"nominal": None, "camera": "camera_rot=0.087,camera_pos=0.02", "noise": "image_noise=0.05"}[level]
+    )
+    assert _flag(argv, "checkpoint").endswith("checkpoints") and _flag(argv, "step") == "10"
+    assert sum(a.startswith("--out=") for a in argv) == 1  # eval_final's --out replaced, not kept
+
+  saved = json.loads((tmp_path / "robustness.json").read_text())
+  cells = saved["summary"]["cells"][TASK]
+  # dp: nominal 3/4, 2/4 -> 62.5; camera 1/4, 0/4 -> 12.5; noise 4/4, 2/4 -> 75.
+  assert cells["dp"]["nominal"]["rates"] == [0.75, 0.5] and cells["dp"]["camera"]["mean"] == pytest.approx(
+    0.125
+  )
+  assert cells["dp"]["perturbed_mean"] == pytest.approx((0.125 + 0.75) / 2)
+  assert cells["dp"]["camera"]["paired"] == {"lost": 4, "gained": 0, "both": 1, "neither": 3, "p": 0.125}
+  assert cells["dp"]["noise"]["paired"] == {"lost": 0, "gained": 1, "both": 5, "neither": 2, "p": 1.0}
+  assert cells["vdp"]["camera"]["paired"]["lost"] == 0 and cells["vdp"]["camera"]["paired"]["gained"] == 1
+  assert cells["vdp"]["noise"]["paired"]["lost"] == 1
+  assert [lv["name"] for lv in saved["levels"]] == ["nominal", "camera", "noise"]
+  assert saved["levels"][1]["perturbation"] == {"camera_rot": 0.087, "camera_pos": 0.02}
+
+  table = (tmp_path / "robustness.md").read_text()
+  assert "| dp | **62.5** ± 17.7 | 12.5 ± 17.7 | **75.0** ± 35.4 | **43.8** |" in table
+  assert "| vdp | 37.5 ± 17.7 | **50.0** ± 0.0 | 25.0 ± 35.4 | 37.5 |" in table
+  assert "| dp | 4 / 0, p=0.12 | 0 / 1, p=1 |" in table
+  assert (tmp_path / "robustness.png").stat().st_size > 0
+  assert table in capsys.readouterr().out
+
+  # A re-run evaluates nothing; --summary_only writes the same table.
+  again = StandIn()
+  assert _main(tmp_path, again) == 0 and again.calls == []
+  (tmp_path / "robustness.md").unlink()
+  assert _main(tmp_path, None, "--summary_only") == 0
+  assert (tmp_path / "robustness.md").read_text() == table
+
+
+def test_failed_evaluation_is_reported_then_retried(tmp_path, capsys):
+  _make_runs(tmp_path, seeds=(0,))
+  args = [f"--workdir={tmp_path}", "--methods=dp,vdp", f"--tasks={TASK}", "--seeds=0", *LEVELS]
+  assert robustness.main(args, runner=StandIn(fail={("vdp", 0, "camera")})) == 1
+  err = capsys.readouterr().err
+  assert "FAILED vdp / poke_cube / seed 0 / camera: vdp_jax.evaluate exited with status 1" in err
+  failed_marker = os.path.join(
+    compare.run_dir(str(tmp_path), "vdp", TASK, 0), "robustness", "camera", f"{TASK}_vdp.json.failed"
+  )
+  assert os.path.exists(failed_marker)
+  retry = StandIn()
+  assert robustness.main(args, runner=retry) == 0
+  assert len(retry.calls) == 1 and not os.path.exists(failed_marker)
+
+
+def test_reports_made_otherwise_are_refused_before_anything_runs(tmp_path, capsys):
+  _make_runs(tmp_path, seeds=(0,))
+  directory = compare.run_dir(str(tmp_path), "dp", TASK, 0)
+  compare._write_json(
+    os.path.join(directory, "robustness", "camera", f"{TASK}_dp.json"),
+    _report("dp", 0, "camera", {"camera_rot": 0.2}),
+  )
+  runner = StandIn()
+  args = [f"--workdir={tmp_path}", "--methods=dp,vdp", f"--tasks={TASK}", "--seeds=0", *LEVELS]
+  with pytest.raises(SystemExit):
+    robustness.main(args, runner=runner)
+  err = capsys.readouterr().err
+  assert "made with perturbation {'camera_rot': 0.2}" in err and "level 'camera' asks for" in err
+  assert runner.calls == []
+  # eval_final with another episode count is not reused: the nominal level is evaluated anew.
+  os.remove(os.path.join(directory, "robustness", "camera", f"{TASK}_dp.json"))
+  assert robustness.main([*args, "--episodes=4"], runner=runner) == 0
+  short = compare.report_path(directory, TASK, "dp")
+  report = json.loads(open(short, encoding="utf-8").read())
+  report["success"] = report["success"][:2]
+  compare._write_json(short, report)
+  rerun = StandIn()
+  assert robustness.main(args, runner=rerun) == 0
+  assert [os.path.basename(_flag(a, "out")) for a in rerun.calls] == ["nominal"]
+
+
+def test_bad_arguments_name_what_is_wrong(tmp_path, capsys):
+  for level, message in (
+    ("camera", "expected NAME=SPEC"),
+    ("9cam=camera_rot=0.1", "expected NAME=SPEC"),
+    ("cam=camera_tilt=0.1", "camera_tilt"),
+    ("cam=camera_rot=0", "SPEC changes nothing"),
+    ("nominal=image_noise=0.1", "'nominal' is the unperturbed level"),
+  ):
+    with pytest.raises(SystemExit):
+      robustness.main(
+        [f"--workdir={tmp_path}", "--methods=dp", f"--tasks={TASK}", "--seeds=0", f"--level={level}"]
+      )
+    assert message in capsys.readouterr().err, level
+  with pytest.raises(SystemExit):
+    robustness.main(
+      [
+        f"--workdir={tmp_path}",
+        "--methods=dp",
+        f"--tasks={TASK}",
+        "--seeds=0",
+        "--level=a=image_noise=0.1",
+        "--level=a=image_noise=0.2",
+      ]
+    )
+  assert "names ['a'] given more than once" in capsys.readouterr().err
+  with pytest.raises(SystemExit):
+    robustness.main([f"--workdir={tmp_path}", "--methods=dp", f"--tasks={TASK}", "--seeds=0"])
+  assert (
+    "no compare_point.json; train and evaluate it with launch/compare.py first" in capsys.readouterr().err
+  )
+
+
+def test_untrained_run_is_skipped_not_evaluated(tmp_path, capsys):
+  _make_runs(tmp_path, seeds=(0,), with_eval_final=())
+  os.rmdir(os.path.join(compare.run_dir(str(tmp_path), "vdp", TASK, 0), "checkpoints", "10"))
+  runner = StandIn()
+  args = [f"--workdir={tmp_path}", "--methods=dp,vdp", f"--tasks={TASK}", "--seeds=0", *LEVELS]
+  assert robustness.main(args, runner=runner) == 0
+  assert {_flag(a, "name") for a in runner.calls} == {"dp"} and len(runner.calls) == 3
+  out = capsys.readouterr().out
+  assert "vdp / poke_cube / seed 0 / camera: skipped, no checkpoint" in out
+  assert "| vdp | – | – | – | – |" in out

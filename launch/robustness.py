@@ -37,6 +37,8 @@ made with another perturbation or episode count, naming it):
                          level loses and gains against nominal with the exact sign-test p
     <summary_name>.json  every record, the tables' numbers, the levels
     <summary_name>.png   grouped bars per task (levels x methods), one dot per seed
+    <summary_name>_levels.png  the first rollout frame of each level (a GIF's first frame), to
+                         see what each perturbation does to the images
 
 SIGTERM stops the running evaluation and the loop; the same command resumes.
 """
@@ -404,6 +406,47 @@ def plot_figure(
   return fig
 
 
+def levels_figure(records: Sequence[Mapping[str, Any]], tasks: Sequence[str], levels: Sequence[Level]):
+  """What each level looks like: per task a row per level, the first frame of the rollout GIF of
+  the first finished record (the same method and seed for every level where one has them all),
+  so the perturbations can be seen side by side. None when no GIF exists."""
+  import imageio.v3 as iio  # pylint: disable=import-outside-toplevel
+  import matplotlib  # pylint: disable=import-outside-toplevel
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+
+  def gif(record):
+    path = os.path.splitext(record.get("report", ""))[0] + ".gif"
+    return path if os.path.exists(path) else None
+
+  panels = []
+  for task in tasks:
+    done = [r for r in records if r["task"] == task and r["status"] == "done" and gif(r)]
+    runs = list(dict.fromkeys((r["method"], r["seed"]) for r in done))
+    have = {(r["method"], r["seed"], r["level"]): r for r in done}
+    complete = [run for run in runs if all((*run, lv.name) in have for lv in levels)]
+    for level in levels:
+      chosen = next((have[(*run, level.name)] for run in complete + runs if (*run, level.name) in have), None)
+      if chosen is not None:
+        frame = iio.imread(gif(chosen), index=0)
+        panels.append(
+          (f"{compare.task_label(task)}: {level.name} ({chosen['method']}, seed {chosen['seed']})", frame)
+        )
+  if not panels:
+    return None
+  height, width = panels[0][1].shape[:2]
+  fig, axes = plt.subplots(
+    len(panels), 1, figsize=(8.0, len(panels) * (8.0 * height / width + 0.35)), squeeze=False
+  )
+  for ax, (title, frame) in zip(axes[:, 0], panels):
+    ax.imshow(frame)
+    ax.set_title(title, fontsize=8, loc="left")
+    ax.axis("off")
+  fig.tight_layout()
+  return fig
+
+
 def write_outputs(
   workdir: str,
   records: list[dict[str, Any]],
@@ -430,6 +473,9 @@ def write_outputs(
   )
   if plot:
     compare._save(plot_figure(summary, methods, tasks, levels), os.path.join(workdir, f"{name}.png"))
+    frames = levels_figure(records, tasks, levels)
+    if frames is not None:
+      compare._save(frames, os.path.join(workdir, f"{name}_levels.png"))
   return table
 
 

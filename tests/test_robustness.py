@@ -10,6 +10,8 @@ import json
 import os
 import sys
 
+import imageio.v3 as iio
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -111,6 +113,8 @@ class StandIn:
     perturbation = robustness.Perturbation.parse(spec).changed()
     assert int(_flag(argv, "episodes")) == EPISODES
     compare._write_json(os.path.join(out, f"{TASK}_{name}.json"), _report(name, seed, level, perturbation))
+    frames = np.full((2, 8, 16, 3), 40 * len(spec) % 255, np.uint8)  # a level's own grey
+    iio.imwrite(os.path.join(out, f"{TASK}_{name}.gif"), frames)
     return 0
 
 
@@ -155,6 +159,15 @@ def test_runs_every_level_reuses_nominal_and_counts_by_hand(tmp_path, capsys):
   assert "| vdp | 37.5 ± 17.7 | **50.0** ± 0.0 | 25.0 ± 35.4 | 37.5 |" in table
   assert "| dp | 4 / 0, p=0.12 | 0 / 1, p=1 |" in table
   assert (tmp_path / "robustness.png").stat().st_size > 0
+  # The levels figure: nominal dp seed 0 has no GIF (its report is eval_final's, written without
+  # one), so the rows come from dp seed 1, the first run with every level.
+  assert (tmp_path / "robustness_levels.png").stat().st_size > 0
+  fig = robustness.levels_figure(
+    saved["records"], [TASK], robustness.parse_levels([lv.split("=", 1)[1] for lv in LEVELS])
+  )
+  assert [ax.get_title(loc="left") for ax in fig.axes] == [
+    f"Poke Cube: {level} (dp, seed 1)" for level in ("nominal", "camera", "noise")
+  ]
   assert table in capsys.readouterr().out
 
   # A re-run evaluates nothing; --summary_only writes the same table.

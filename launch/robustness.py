@@ -306,6 +306,11 @@ def summarize(
             "both": fields["both"],
             "neither": fields["neither"],
             "p": fields["p"],
+            # Successes kept: perturbed over nominal successes on the same resets (None without
+            # a nominal success); it compares methods whose nominal rates differ.
+            "retained": (fields["both"] + fields["only_method"]) / (fields["both"] + fields["only_reference"])
+            if fields["both"] + fields["only_reference"]
+            else None,
           }
       perturbed = [row[lv.name]["mean"] for lv in levels if lv.name != NOMINAL]
       row["perturbed_mean"] = statistics.fmean(perturbed) if perturbed and None not in perturbed else None
@@ -349,7 +354,8 @@ def format_markdown(
       )
     lines += [
       "",
-      "Against nominal, the same resets (episodes pooled over seeds): lost / gained, sign-test p.",
+      "Against nominal, the same resets (episodes pooled over seeds): episodes lost / gained, the "
+      "sign-test p of those, and the successes kept (perturbed successes over nominal ones).",
       "",
       "| Method | " + " | ".join(lv.name for lv in levels[1:]) + " |",
       "|---|" + "---:|" * (len(levels) - 1),
@@ -358,6 +364,7 @@ def format_markdown(
       pairs = [rows[method][lv.name]["paired"] for lv in levels[1:]]
       cells = [
         f"{p['lost']} / {p['gained']}, p={p['p']:.2g}"
+        + ("" if p["retained"] is None else f"; kept {100 * p['retained']:.0f}%")
         if p["lost"] + p["gained"] + p["both"] + p["neither"]
         else "–"
         for p in pairs

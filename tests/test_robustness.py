@@ -147,8 +147,25 @@ def test_runs_every_level_reuses_nominal_and_counts_by_hand(tmp_path, capsys):
     0.125
   )
   assert cells["dp"]["perturbed_mean"] == pytest.approx((0.125 + 0.75) / 2)
-  assert cells["dp"]["camera"]["paired"] == {"lost": 4, "gained": 0, "both": 1, "neither": 3, "p": 0.125}
-  assert cells["dp"]["noise"]["paired"] == {"lost": 0, "gained": 1, "both": 5, "neither": 2, "p": 1.0}
+  # Successes kept: dp camera 1 of 5, noise 6 of 5; vdp camera 4 of 3, noise 2 of 3.
+  assert cells["dp"]["camera"]["paired"] == {
+    "lost": 4,
+    "gained": 0,
+    "both": 1,
+    "neither": 3,
+    "p": 0.125,
+    "retained": pytest.approx(0.2),
+  }
+  assert cells["dp"]["noise"]["paired"] == {
+    "lost": 0,
+    "gained": 1,
+    "both": 5,
+    "neither": 2,
+    "p": 1.0,
+    "retained": pytest.approx(1.2),
+  }
+  assert cells["vdp"]["camera"]["paired"]["retained"] == pytest.approx(4 / 3)
+  assert cells["vdp"]["noise"]["paired"]["retained"] == pytest.approx(2 / 3)
   assert cells["vdp"]["camera"]["paired"]["lost"] == 0 and cells["vdp"]["camera"]["paired"]["gained"] == 1
   assert cells["vdp"]["noise"]["paired"]["lost"] == 1
   assert [lv["name"] for lv in saved["levels"]] == ["nominal", "camera", "noise"]
@@ -157,7 +174,7 @@ def test_runs_every_level_reuses_nominal_and_counts_by_hand(tmp_path, capsys):
   table = (tmp_path / "robustness.md").read_text()
   assert "| dp | **62.5** ± 17.7 | 12.5 ± 17.7 | **75.0** ± 35.4 | **43.8** |" in table
   assert "| vdp | 37.5 ± 17.7 | **50.0** ± 0.0 | 25.0 ± 35.4 | 37.5 |" in table
-  assert "| dp | 4 / 0, p=0.12 | 0 / 1, p=1 |" in table
+  assert "| dp | 4 / 0, p=0.12; kept 20% | 0 / 1, p=1; kept 120% |" in table
   assert (tmp_path / "robustness.png").stat().st_size > 0
   # The levels figure: nominal dp seed 0 has no GIF (its report is eval_final's, written without
   # one), so the rows come from dp seed 1, the first run with every level.

@@ -452,3 +452,22 @@ def test_stale_calibration_moves_the_image_but_not_the_reported_pose():
   for c, cam in enumerate(env.camera_names):
     np.testing.assert_allclose(obs[f"extrinsics_{cam}"], true_pose[c], atol=1e-6)
     np.testing.assert_array_equal(obs[f"image_{cam}"], state.obs[f"image_{cam}"])
+
+
+def test_layout_shift_and_robot_init_move_the_reset_as_asked():
+  """Same reset key, nominal against layout_shift + robot_init: the cube and its goal move by
+  exactly the shift, the initial TCP by a nonzero offset within robot_init per axis."""
+  key = jax.random.PRNGKey(7)
+
+  def reset_points(perturbation):
+    env = envs.make("poke_cube", render=False, perturbation=perturbation)
+    state = jax.jit(env.reset)(key)
+    points = dict(zip(env.focus_point_names, np.asarray(env.focus_points(state.pipeline_state, state.info))))
+    return points, np.asarray(state.info["target_pos"])
+
+  nominal, nominal_tcp = reset_points(perturb.Perturbation())
+  moved, moved_tcp = reset_points(perturb.Perturbation(layout_shift=(0.02, -0.01), robot_init=0.03))
+  for name in ("cube", "goal"):
+    np.testing.assert_allclose(moved[name][:2] - nominal[name][:2], [0.02, -0.01], atol=1e-5)
+  offset = moved_tcp - nominal_tcp
+  assert np.abs(offset).max() <= 0.03 + 1e-6 and np.abs(offset).max() > 1e-3

@@ -1,6 +1,6 @@
 r"""Trained runs x perturbations: closed-loop success under distribution shift (paper Table III).
 
-The form of the paper's LIBERO-Plus table (Table III, Sec. IV-C) on the MJX tasks:
+The form of the paper's LIBERO-Plus table (Table III, Sec. IV-B) on the MJX tasks:
 
     python launch/robustness.py --workdir=runs/compare --tasks=place_sphere --seeds=0,1 \
         --methods=dit_block_policy,dp_small,vdp_12

@@ -230,14 +230,17 @@ def read_point(point: Mapping[str, Any]) -> dict[str, Any]:
   }
 
 
-def run_points(points: Sequence[dict[str, Any]], runner: compare.Runner, log=print) -> list[dict[str, Any]]:
-  """Evaluates every point without a finished report; returns all records."""
+def run_points(
+  points: Sequence[dict[str, Any]], runner: compare.Runner, known: Sequence[dict] | None = None, log=print
+) -> list[dict[str, Any]]:
+  """Evaluates every point without a finished report; returns all records. `known`: the points'
+  records already read (`read_point`), so their reports are not read again."""
   records = []
   for i, point in enumerate(points):
     head = (
       f"[{i + 1}/{len(points)}] {point['method']} / {point['task']} / seed {point['seed']} / {point['level']}"
     )
-    record = read_point(point)
+    record = known[i] if known is not None else read_point(point)
     if record["status"] == "done":
       log(f"{head}: done ({100 * record['success_rate']:.1f}%)")
     elif point["missing_checkpoint"]:
@@ -523,7 +526,7 @@ def main(argv: Sequence[str] | None = None, runner: compare.Runner | None = None
     jax_cache = os.path.join(args.workdir, "jax_cache") if args.jax_cache is None else args.jax_cache
     previous = signal.signal(signal.SIGTERM, compare._forward_signal)
     try:
-      records = run_points(points, runner or compare.subprocess_runner(jax_cache))
+      records = run_points(points, runner or compare.subprocess_runner(jax_cache), finished)
     except compare.Interrupted as stop:
       print(f"{stop}; run the same command to resume", file=sys.stderr)
       records = [read_point(p) for p in points]

@@ -93,7 +93,7 @@ def load_checkpoint_policy(directory: str, args: argparse.Namespace):
     wrist_camera=config.model.num_cameras > 1,
     episode_length=args.episode_length,
     depth=rollout.needs_depth(policy),  # GT-depth ablation: the policy reads observation['depth']
-    perturbation=envs.Perturbation.parse(args.perturb),
+    perturbation=args.perturbation,
   )
   eval_config = rollout.EvalConfig(
     num_episodes=args.episodes,
@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
   )
   args = parser.parse_args(argv)
   try:
-    envs.Perturbation.parse(args.perturb)
+    args.perturbation = envs.Perturbation.parse(args.perturb)
   except ValueError as err:
     parser.error(f"--perturb: {err}")
   baselines = [b for b in args.baselines.split(",") if b]
@@ -225,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
       args.task or "poke_cube",
       image_hw=(size, size),
       episode_length=args.episode_length,
-      perturbation=envs.Perturbation.parse(args.perturb),
+      perturbation=args.perturbation,
     )
     policy, params, text = build_policy(args.policy, env, config, 384)
     named = [(args.policy.replace(":", "_").replace(".", "_"), policy, params)]

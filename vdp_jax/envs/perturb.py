@@ -86,9 +86,9 @@ class Perturbation:
           values[name] = float(text)
       except ValueError:
         raise ValueError(f"perturbation {spec!r}: {name}={text!r} is not a {kinds[name]}") from None
-    lengths = {"layout_shift": 2, "table_rgb": 3}
-    for name, length in lengths.items():
-      if name in values and len(values[name]) != length:
+    for name, value in values.items():
+      length = str(kinds[name]).count("float") if isinstance(value, tuple) else None
+      if length is not None and len(value) != length:
         raise ValueError(f"perturbation {spec!r}: {name} takes {length} values a:b{':c' * (length == 3)}")
     negative = [k for k, v in values.items() if isinstance(v, float) and v < 0]
     if negative:

@@ -38,6 +38,9 @@ made with another perturbation or episode count, naming it):
                          level loses and gains against nominal with the exact sign-test p
     <summary_name>.json  every record, the tables' numbers, the levels
     <summary_name>.png   grouped bars per task (levels x methods), one dot per seed
+    <summary_name>_dose.png    per level, successes kept against the size of the episode's draw
+                         (the same in .md: episodes split into terciles of e.g. the camera rotation
+                         each reset drew, vdp_jax.evaluate's `perturbation_draws`)
     <summary_name>_levels.png  the first rollout frame of each level (a GIF's first frame), to
                          see what each perturbation does to the images
 
@@ -47,6 +50,7 @@ SIGTERM stops the running evaluation and the loop; the same command resumes.
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import os
 import shlex
@@ -58,6 +62,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 for _path in (ROOT, os.path.dirname(os.path.abspath(__file__))):
   if _path not in sys.path:
@@ -65,6 +71,7 @@ for _path in (ROOT, os.path.dirname(os.path.abspath(__file__))):
 
 import compare
 
+from vdp_jax.envs import perturb
 from vdp_jax.envs.perturb import Perturbation
 
 NOMINAL = "nominal"
@@ -203,6 +210,39 @@ def finished_report(point: Mapping[str, Any]) -> tuple[str | None, dict | None]:
   return None, None
 
 
+@functools.lru_cache(maxsize=64)
+def _recompute_draws(task: str, wrist: bool, perturbation: Perturbation, seed: int, episodes: int) -> dict:
+  """rollout.perturbation_draws of an evaluation; cached, as every method of a seed shares them."""
+  from vdp_jax import envs  # pylint: disable=import-outside-toplevel
+  from vdp_jax.eval import rollout  # pylint: disable=import-outside-toplevel
+
+  env = envs.make(task, render=False, wrist_camera=wrist, perturbation=perturbation)
+  return rollout.perturbation_draws(env, rollout.EvalConfig(num_episodes=episodes, seed=seed))
+
+
+def report_draws(point: Mapping[str, Any], path: str, report: dict) -> dict[str, list]:
+  """The report's per-episode ``perturbation_draws``. A report from before vdp_jax.evaluate wrote
+  them gets them recomputed from its reset seed (the draws are a function of the reset keys, the
+  perturbation and the camera count: ``TabletopEnv.perturbation_draws``, no rollout) and saved
+  back into it, so this happens once. {} when the run's config.json, which gives the cameras, is
+  gone."""
+  if "perturbation_draws" in report:
+    return report["perturbation_draws"]
+  config = compare._read_json(os.path.join(point["run_dir"], "config.json"))
+  if config is None or "num_cameras" not in config.get("model", {}):
+    return {}
+  report["perturbation_draws"] = _recompute_draws(
+    point["task"],
+    int(config["model"]["num_cameras"]) > 1,
+    Perturbation.from_dict(point["perturbation"]),
+    int(report["seed"]),
+    len(report["success"]),
+  )
+  report["perturbation_draws_recomputed"] = True  # by launch/robustness.py, after the evaluation
+  compare._write_json(path, report)
+  return report["perturbation_draws"]
+
+
 def read_point(point: Mapping[str, Any]) -> dict[str, Any]:
   """The record of one point: status done | pending | failed, and its per-episode outcomes."""
   record = {k: point[k] for k in ("method", "task", "seed", "level", "perturbation", "episodes")}
@@ -227,6 +267,7 @@ def read_point(point: Mapping[str, Any]) -> dict[str, Any]:
     "subgoal_rates": dict(report.get("subgoal_rates", {})),
     "errors": list(report.get("errors", [])),
     "eval_seed": report.get("seed"),
+    "draws": report_draws(point, path, report) if point["perturbation"] else {},
   }
 
 
@@ -320,6 +361,162 @@ def summarize(
       row["perturbed_mean"] = statistics.fmean(perturbed) if perturbed and None not in perturbed else None
       cells[task][method] = row
   return {"cells": cells, "seeds": seeds}
+
+
+def _shift_p(lost_dose: np.ndarray, kept_dose: np.ndarray, permutations: int = 20000) -> float | None:
+  """One-sided permutation p that the nominal successes a level loses had larger draws than those
+  it keeps (difference of mean dose; fixed rng, so a summary is reproducible). None when either
+  group is empty."""
+  if not len(lost_dose) or not len(kept_dose):
+    return None
+  pooled = np.concatenate([lost_dose, kept_dose])
+  observed = lost_dose.mean() - kept_dose.mean()
+  rng = np.random.default_rng(0)
+  order = np.argsort(rng.random((permutations, len(pooled))), axis=1)
+  shuffled = pooled[order]
+  diffs = shuffled[:, : len(lost_dose)].mean(axis=1) - shuffled[:, len(lost_dose) :].mean(axis=1)
+  return float((1 + np.sum(diffs >= observed - 1e-12)) / (1 + permutations))
+
+
+def dose_summary(
+  records: Sequence[Mapping[str, Any]],
+  methods: Sequence[str],
+  tasks: Sequence[str],
+  levels: Sequence[Level],
+  bins: int = 3,
+) -> dict[str, Any]:
+  """Per task and perturbed level with per-episode draws (`perturbation_draws`): the episodes,
+  pooled over seeds finished at the level and nominally, split into `bins` equal-count bins of the
+  level's dose (`perturb.episode_dose`: e.g. the largest camera rotation). The draws depend on the
+  reset seed only, so every method's bins hold the same episodes. Per method and bin: episodes,
+  nominal and perturbed successes, lost and gained; and per method the permutation p that lost
+  nominal successes had larger doses than kept ones (`_shift_p`)."""
+  by_key = {(r["task"], r["method"], r["seed"], r["level"]): r for r in records}
+  seeds = sorted({r["seed"] for r in records})
+  out: dict[str, Any] = {}
+  for task in tasks:
+    out[task] = {}
+    for level in levels:
+      if level.name == NOMINAL:
+        continue
+      per_seed = {}  # seed -> (draw name, description, dose (episodes,))
+      for s in seeds:
+        for m in methods:
+          record = by_key.get((task, m, s, level.name), {})
+          dose = perturb.episode_dose(record.get("draws") or {}) if record.get("status") == "done" else None
+          if dose is not None:
+            per_seed[s] = dose
+            break
+      if not per_seed:
+        continue
+      names = {d[0] for d in per_seed.values()}
+      name, what, _ = next(iter(per_seed.values()))
+      all_doses = np.concatenate([d[2] for d in per_seed.values()])
+      edges = np.quantile(all_doses, np.linspace(0, 1, bins + 1))
+      rows = {}
+      for method in methods:
+        dose, nominal, shifted = [], [], []
+        for s, (_, _, d) in per_seed.items():
+          a = by_key.get((task, method, s, NOMINAL), {})
+          b = by_key.get((task, method, s, level.name), {})
+          if a.get("status") == b.get("status") == "done" and len(a["episode_success"]) == len(d):
+            dose.append(d)
+            nominal.append(np.asarray(a["episode_success"], bool))
+            shifted.append(np.asarray(b["episode_success"], bool))
+        if not dose:
+          continue
+        dose, nominal, shifted = np.concatenate(dose), np.concatenate(nominal), np.concatenate(shifted)
+        which = np.clip(np.searchsorted(edges, dose, side="right") - 1, 0, bins - 1)
+        rows[method] = {
+          "bins": [
+            {
+              "episodes": int(np.sum(k := which == b)),
+              "nominal": int(np.sum(nominal & k)),
+              "perturbed": int(np.sum(shifted & k)),
+              "lost": int(np.sum(nominal & ~shifted & k)),
+              "gained": int(np.sum(~nominal & shifted & k)),
+              "median_dose": float(np.median(dose[k])) if k.any() else None,
+            }
+            for b in range(bins)
+          ],
+          "p_lost_larger": _shift_p(dose[nominal & ~shifted], dose[nominal & shifted]),
+          "seeds": sorted(per_seed),
+        }
+      out[task][level.name] = {
+        "draw": name if len(names) == 1 else sorted(names),
+        "dose": what,
+        "edges": edges.tolist(),
+        "methods": rows,
+      }
+  return out
+
+
+def _kept(b: Mapping[str, Any]) -> str:
+  return f"{100 * b['perturbed'] / b['nominal']:.0f}%" if b["nominal"] else "–"
+
+
+def format_dose_markdown(dose: Mapping[str, Any], methods: Sequence[str], tasks: Sequence[str]) -> str:
+  """The dose tables: per task and level, successes kept per dose bin and the p of `_shift_p`."""
+  lines = []
+  for task in tasks:
+    if not dose.get(task):
+      continue
+    lines += [
+      "",
+      f"## {compare.task_label(task)}: by perturbation size",
+      "",
+      "Episodes pooled over seeds and split into equal-count bins of each level's draw (the same "
+      "episodes for every method): successes kept per bin (perturbed over nominal successes, with "
+      "nominal successes in brackets), small to large; p: one-sided permutation test that the "
+      "nominal successes lost had larger draws than those kept.",
+      "",
+      "| Level | draw: bin edges | Method | kept per bin | p |",
+      "|---|---|---|---|---:|",
+    ]
+    for level, entry in dose[task].items():
+      edges = " / ".join(f"{e:.3g}" for e in entry["edges"])
+      for i, method in enumerate(m for m in methods if m in entry["methods"]):
+        row = entry["methods"][method]
+        kept = ", ".join(f"{_kept(b)} ({b['nominal']})" for b in row["bins"])
+        p = "–" if row["p_lost_larger"] is None else f"{row['p_lost_larger']:.2g}"
+        head = f"{level} | {entry['dose']}: {edges}" if i == 0 else " | "
+        lines.append(f"| {head} | {compare.DISPLAY_NAMES.get(method, method)} | {kept} | {p} |")
+  return "\n".join(lines) + ("\n" if lines else "")
+
+
+def dose_figure(dose: Mapping[str, Any], methods: Sequence[str], tasks: Sequence[str]):
+  """A panel per (task, level) with draws: successes kept (%) against the bin's median dose, a
+  line per method. None when no level has draws."""
+  panels = [(task, level, entry) for task in tasks for level, entry in dose.get(task, {}).items()]
+  if not panels:
+    return None
+  import matplotlib  # pylint: disable=import-outside-toplevel
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+
+  cols = min(4, len(panels))
+  rows = -(-len(panels) // cols)
+  fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.8 * rows), squeeze=False)
+  for ax, (task, level, entry) in zip(axes.flat, panels):
+    for i, method in enumerate(methods):
+      row = entry["methods"].get(method)
+      if row is None:
+        continue
+      points = [(b["median_dose"], 100 * b["perturbed"] / b["nominal"]) for b in row["bins"] if b["nominal"]]
+      if points:
+        xs, ys = zip(*points)
+        ax.plot(xs, ys, "o-", color=f"C{i % 10}", label=compare.DISPLAY_NAMES.get(method, method))
+    ax.axhline(100, color="grey", lw=0.8, ls="--")
+    ax.set_xlabel(entry["dose"], fontsize=7)
+    ax.set_ylabel("successes kept (%)", fontsize=7)
+    ax.set_title(f"{compare.task_label(task)}: {level}", fontsize=8)
+    ax.tick_params(labelsize=7)
+  for ax in list(axes.flat)[len(panels) :]:
+    ax.axis("off")
+  axes.flat[0].legend(fontsize=6)
+  fig.tight_layout()
+  return fig
 
 
 def _cell(cell: Mapping[str, Any], best: float | None) -> str:
@@ -468,7 +665,10 @@ def write_outputs(
   plot: bool = True,
 ) -> str:
   summary = summarize(records, methods, tasks, levels)
-  table = format_markdown(summary, methods, tasks, levels)
+  summary["dose"] = dose_summary(records, methods, tasks, levels)
+  table = format_markdown(summary, methods, tasks, levels) + format_dose_markdown(
+    summary["dose"], methods, tasks
+  )
   os.makedirs(workdir, exist_ok=True)
   with open(os.path.join(workdir, f"{name}.md"), "w", encoding="utf-8") as f:
     f.write(table)
@@ -484,6 +684,9 @@ def write_outputs(
   )
   if plot:
     compare._save(plot_figure(summary, methods, tasks, levels), os.path.join(workdir, f"{name}.png"))
+    by_size = dose_figure(summary["dose"], methods, tasks)
+    if by_size is not None:
+      compare._save(by_size, os.path.join(workdir, f"{name}_dose.png"))
     frames = levels_figure(records, tasks, levels)
     if frames is not None:
       compare._save(frames, os.path.join(workdir, f"{name}_levels.png"))

@@ -471,3 +471,73 @@ def test_layout_shift_and_robot_init_move_the_reset_as_asked():
     np.testing.assert_allclose(moved[name][:2] - nominal[name][:2], [0.02, -0.01], atol=1e-5)
   offset = moved_tcp - nominal_tcp
   assert np.abs(offset).max() <= 0.03 + 1e-6 and np.abs(offset).max() > 1e-3
+
+
+def test_perturbation_draws_are_the_sizes_of_what_reset_drew():
+  """perturbation_draws(key) against the reset from the same key, in float64 numpy: camera
+  rotation angles from the eigenvalues of the offsets, shifts, light tilt and scale, colour
+  changes, and the TCP and object offsets against the nominal reset from that key."""
+  key = jax.random.PRNGKey(7)
+  p = perturb.Perturbation(
+    camera_rot=0.2, camera_pos=0.03, robot_init=0.03, light_dir=0.4, light_scale=0.3,
+    object_color=0.2, table_color=0.3, layout_noise=0.03,
+  )  # fmt: skip
+  env = envs.make("poke_cube", render=False, perturbation=p)
+  state = jax.jit(env.reset)(key)
+  draws = jax.tree.map(np.asarray, jax.jit(env.perturbation_draws)(key))
+  info = jax.tree.map(lambda x: np.asarray(x, np.float64), state.info)
+
+  rotations_ = info["cam_delta"][:, :3, :3]
+  angles = [np.abs(np.angle(np.linalg.eigvals(r))).max() for r in rotations_]
+  np.testing.assert_allclose(draws["camera_rot_deg"], np.degrees(angles), atol=1e-3)
+  assert 0.1 < max(angles) <= 0.2 * np.sqrt(3) + 1e-6
+  np.testing.assert_allclose(
+    draws["camera_shift_cm"], 100 * np.linalg.norm(info["cam_delta"][:, :3, 3], axis=-1), atol=1e-4
+  )
+  base_dir = np.asarray(env.base_light_dir, np.float64)
+  cos = info["light_dir"] @ base_dir / np.linalg.norm(info["light_dir"]) / np.linalg.norm(base_dir)
+  np.testing.assert_allclose(draws["light_tilt_deg"], np.degrees(np.arccos(cos)), atol=1e-2)
+  np.testing.assert_allclose(draws["light_scale"], info["light_scale"], atol=1e-6)
+  change = np.linalg.norm(info["geom_rgb"] - np.asarray(env.base_geom_rgb, np.float64), axis=-1)
+  np.testing.assert_allclose(draws["table_color_shift"], change[env.table_geom], atol=1e-5)
+  np.testing.assert_allclose(draws["object_color_shift"], change[env._object_geom_mask].max(), atol=1e-5)
+  assert change[env._object_geom_mask].max() > 0.01 and change[env.table_geom] > 0.01
+
+  nominal_env = envs.make("poke_cube", render=False)
+  nominal = jax.jit(nominal_env.reset)(key)
+  tcp_offset = np.asarray(state.info["target_pos"], np.float64) - np.asarray(nominal.info["target_pos"])
+  np.testing.assert_allclose(draws["robot_init_cm"], 100 * np.linalg.norm(tcp_offset), atol=1e-3)
+  points = lambda e, s: dict(
+    zip(e.focus_point_names, np.asarray(e.focus_points(s.pipeline_state, s.info), np.float64))
+  )  # noqa: E731
+  moved_cube, nominal_cube = points(env, state)["cube"], points(nominal_env, nominal)["cube"]
+  np.testing.assert_allclose(
+    draws["layout_offset_cm"], 100 * np.linalg.norm(moved_cube[:2] - nominal_cube[:2]), atol=1e-3
+  )
+  assert draws["layout_offset_cm"] > 0.1
+
+  # The nominal task draws nothing: zero sizes, scale 1.
+  zero = jax.jit(nominal_env.perturbation_draws)(key)
+  for name, value in zero.items():
+    np.testing.assert_allclose(value, 1.0 if name == "light_scale" else 0.0, atol=1e-5, err_msg=name)
+
+
+def test_recorded_draws_and_dose_pick_the_changed_fields():
+  draws = {
+    "camera_rot_deg": np.array([[1.0, 3.0], [2.0, 0.5]]),
+    "camera_shift_cm": np.array([[0.1, 0.2], [0.3, 0.4]]),
+    "light_scale": np.array([0.7, 1.2]),
+    "light_tilt_deg": np.array([5.0, 6.0]),
+    "table_color_shift": np.zeros(2),
+  }
+  camera = perturb.Perturbation(camera_rot=0.1, camera_pos=0.02, stale_calibration=True)
+  assert perturb.recorded_draws(camera, draws) == {
+    "camera_rot_deg": [[1.0, 3.0], [2.0, 0.5]],
+    "camera_shift_cm": [[0.1, 0.2], [0.3, 0.4]],
+  }
+  assert perturb.recorded_draws(perturb.Perturbation(image_noise=0.1), draws) == {}
+  name, _, dose = perturb.episode_dose(perturb.recorded_draws(camera, draws))
+  assert name == "camera_rot_deg" and dose.tolist() == [3.0, 2.0]  # the larger of the two cameras
+  name, _, dose = perturb.episode_dose(perturb.recorded_draws(perturb.Perturbation(light_scale=0.5), draws))
+  assert name == "light_scale" and np.allclose(dose, [0.3, 0.2])
+  assert perturb.episode_dose({}) is None

@@ -200,6 +200,15 @@ def test_evaluate_serves_a_checkpoint_beside_the_random_baseline(tmp_path, capsy
   report = json.loads((perturbed / "poke_cube_volumedp.json").read_text())
   assert report["perturbation"] == {"camera_pos": 0.03, "camera_rot": 0.1, "stale_calibration": True}
   assert json.loads((out / "poke_cube_volumedp.json").read_text())["perturbation"] == {}
+  # Per episode, the sizes of the camera offsets each reset drew (one camera here), within the
+  # bounds of a per-axis draw: rotation up to 0.1 rad per axis, shift up to 3 cm per axis.
+  draws = report["perturbation_draws"]
+  assert sorted(draws) == ["camera_rot_deg", "camera_shift_cm"]
+  rot, shift = np.asarray(draws["camera_rot_deg"]), np.asarray(draws["camera_shift_cm"])
+  assert rot.shape == shift.shape == (2, 1) and len(set(rot[:, 0])) == 2
+  assert (0.5 < rot).all() and (rot <= np.degrees(0.1 * np.sqrt(3)) + 1e-4).all()
+  assert (0.1 < shift).all() and (shift <= 3 * np.sqrt(3) + 1e-4).all()
+  assert json.loads((out / "poke_cube_volumedp.json").read_text())["perturbation_draws"] == {}
   nominal_frames = iio.imread(out / "poke_cube_volumedp.gif", index=None)
   perturbed_frames = iio.imread(perturbed / "poke_cube_volumedp.gif", index=None)
   assert nominal_frames.shape == perturbed_frames.shape

@@ -278,3 +278,85 @@ def test_untrained_run_is_skipped_not_evaluated(tmp_path, capsys):
   out = capsys.readouterr().out
   assert "vdp / poke_cube / seed 0 / camera: skipped, no checkpoint" in out
   assert "| vdp | – | – | – | – |" in out
+
+
+# Per-episode camera rotations the stand-in reports for the camera level, by seed (degrees); with
+# two bins of the pooled eight, episodes 0 and 2 of each seed fall in the small bin (1-4 degrees).
+CAMERA_DOSES = {0: [1.0, 5.0, 2.0, 6.0], 1: [3.0, 7.0, 4.0, 8.0]}
+
+
+class StandInWithDraws(StandIn):
+  """The stand-in of a vdp_jax.evaluate that writes ``perturbation_draws`` (the camera level's
+  rotations of CAMERA_DOSES; image noise draws nothing per reset)."""
+
+  def __call__(self, argv, log_path):
+    rc = super().__call__(argv, log_path)
+    out, name, seed = _flag(argv, "out"), _flag(argv, "name"), int(_flag(argv, "seed")) - 1000
+    path = os.path.join(out, f"{TASK}_{name}.json")
+    report = json.loads(open(path).read())
+    report["perturbation_draws"] = (
+      {"camera_rot_deg": [[d] for d in CAMERA_DOSES[seed]], "camera_shift_cm": [[0.5]] * EPISODES}
+      if os.path.basename(out) == "camera"
+      else {}
+    )
+    compare._write_json(path, report)
+    return rc
+
+
+def test_dose_bins_count_by_hand(tmp_path):
+  """Episodes binned by the camera rotation their reset drew, counted by hand from OUTCOMES.
+  dp, small bin (s0 e0, s0 e2, s1 e0, s1 e2): nominal 4, perturbed 1 (lost 3); large bin: nominal 1
+  (s0 e1), lost. vdp: small 2 -> 2; large 1 -> 2 (s0 e3 gained). dp's permutation p: lost doses
+  {1, 3, 4, 5}, kept {2}; of the 5 ways to keep one, those with a mean gap >= the observed keep 1
+  or 2: p = 2/5."""
+  _make_runs(tmp_path)
+  assert _main(tmp_path, StandInWithDraws()) == 0
+  saved = json.loads((tmp_path / "robustness.json").read_text())
+  assert "noise" not in saved["summary"]["dose"][TASK]  # image noise: no per-reset draw
+  dose = robustness.dose_summary(
+    saved["records"], METHODS, [TASK], robustness.parse_levels([lv.split("=", 1)[1] for lv in LEVELS]), bins=2
+  )[TASK]["camera"]
+  assert dose["draw"] == "camera_rot_deg" and dose["edges"] == [1.0, 4.5, 8.0]
+  dp, vdp = dose["methods"]["dp"], dose["methods"]["vdp"]
+  strip = lambda bins: [{k: v for k, v in b.items() if k != "median_dose"} for b in bins]  # noqa: E731
+  assert strip(dp["bins"]) == [
+    {"episodes": 4, "nominal": 4, "perturbed": 1, "lost": 3, "gained": 0},
+    {"episodes": 4, "nominal": 1, "perturbed": 0, "lost": 1, "gained": 0},
+  ]
+  assert strip(vdp["bins"]) == [
+    {"episodes": 4, "nominal": 2, "perturbed": 2, "lost": 0, "gained": 0},
+    {"episodes": 4, "nominal": 1, "perturbed": 2, "lost": 0, "gained": 1},
+  ]
+  assert [b["median_dose"] for b in dp["bins"]] == [2.5, 6.5]
+  assert dp["p_lost_larger"] == pytest.approx(0.4, abs=0.015) and vdp["p_lost_larger"] is None
+  table = (tmp_path / "robustness.md").read_text()
+  assert "## Poke Cube: by perturbation size" in table
+  assert "| camera | largest camera rotation (deg): 1 / 3.33 / 5.67 / 8 | dp |" in table
+  assert (tmp_path / "robustness_dose.png").stat().st_size > 0
+
+
+def test_reports_without_draws_get_them_from_their_reset_seed(tmp_path):
+  """A report written before vdp_jax.evaluate recorded draws: read_point recomputes them from the
+  report's seed, episode count and the run's cameras (config.json) and saves them into it; without
+  config.json it reports none."""
+  from vdp_jax import envs
+  from vdp_jax.eval import rollout
+
+  _make_runs(tmp_path, seeds=(0,))
+  levels = robustness.parse_levels([lv.split("=", 1)[1] for lv in LEVELS])
+  points = robustness.build_points(str(tmp_path), ["dp"], [TASK], [0], levels)
+  robustness.run_points(points, StandIn(), log=lambda *_: None)
+  camera = next(p for p in points if p["level"] == "camera")
+  assert robustness.read_point(camera)["draws"] == {}  # no config.json: no cameras to count
+  compare._write_json(os.path.join(camera["run_dir"], "config.json"), {"model": {"num_cameras": 1}})
+  record = robustness.read_point(camera)
+  env = envs.make(
+    TASK,
+    render=False,
+    wrist_camera=False,
+    perturbation=robustness.Perturbation.parse(LEVELS[0].split("=", 2)[2]),
+  )
+  expected = rollout.perturbation_draws(env, rollout.EvalConfig(num_episodes=EPISODES, seed=1000))
+  assert record["draws"] == expected and np.asarray(expected["camera_rot_deg"]).shape == (EPISODES, 1)
+  saved = json.loads(open(camera["report"]).read())
+  assert saved["perturbation_draws"] == expected and saved["perturbation_draws_recomputed"] is True

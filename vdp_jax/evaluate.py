@@ -18,7 +18,8 @@ launch/robustness.py runs a suite of them over trained runs.
 Writes ``<out>/<task>_<policy>.json`` (success rate with a 95% Wilson interval, episode
 lengths, the fraction of episodes that reached each of the task's intermediate stages,
 ``subgoal_rates``; per episode, ``success`` and ``subgoals_reached``; the ``perturbation``'s
-changed fields, {} when nominal), ``<task>_<policy>.gif`` (a few rollouts) and ``summary.png``
+changed fields, {} when nominal, and its ``perturbation_draws``, per episode the sizes of what
+each reset drew, e.g. ``camera_rot_deg``), ``<task>_<policy>.gif`` (a few rollouts) and ``summary.png``
 (all policies). Exit status 2 if any episode had non-finite
 physics (reported as an error, not counted as a failure); 1 if ``--require_better_than=<baseline>``
 and the policy's success rate is not above it.
@@ -111,6 +112,7 @@ def load_checkpoint_policy(directory: str, args: argparse.Namespace):
 def run_policies(env, named_policies, config: rollout.EvalConfig, text, out_dir: str | None):
   """Rolls out each (name, policy, params) on the same reset seeds; returns their reports."""
   text = jnp.asarray(text, jnp.float32)
+  draws = rollout.perturbation_draws(env, config)  # the same resets for every policy
   reports = []
   for name, policy, params in named_policies:
     run = rollout.make_evaluator(env, policy, config, text_dim=int(text.shape[-1]))
@@ -118,6 +120,7 @@ def run_policies(env, named_policies, config: rollout.EvalConfig, text, out_dir:
     results = run(params, text)
     report = rollout.summarize(env, results, config, name)
     report["perturbation"] = env.config.perturbation.changed()
+    report["perturbation_draws"] = draws
     report["seconds"] = time.time() - t0
     reports.append(report)
     if out_dir:

@@ -37,6 +37,12 @@ from vdp_jax.envs import perturb, render, rotations, scene
 State = brax_base.State
 
 
+def _reset_keys(rng: jax.Array) -> jax.Array:
+  """(8,) keys of one reset: TCP, robot-init noise, layout, layout offset, cameras, light, colours,
+  the episode's own. One function so that ``reset`` and ``perturbation_draws`` cannot drift apart."""
+  return jax.random.split(rng, 8)
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
   """Options shared by all tasks.
@@ -243,8 +249,8 @@ class TabletopEnv(brax_base.Env, abc.ABC):
   def reset(self, rng: jax.Array) -> State:
     """New episode from ``rng`` (a PRNG key). Returns a brax ``State`` (unbatched)."""
     p = self.config.perturbation
-    k_tcp, k_robot, k_layout, k_off, k_cam, k_light, k_col, k_next = jax.random.split(rng, 8)
-    tcp = self.init_tcp(k_tcp) + jax.random.uniform(k_robot, (3,), minval=-1.0, maxval=1.0) * p.robot_init
+    k_tcp, k_robot, k_layout, k_off, k_cam, k_light, k_col, k_next = _reset_keys(rng)
+    tcp = self.init_tcp(k_tcp) + perturb.robot_init_offset(k_robot, p)
     tcp = jnp.clip(tcp, WORKSPACE[0], WORKSPACE[1])
     quat = jnp.array([1.0, 0.0, 0.0, 0.0])
     data = mjx.make_data(self.mjx_model)
@@ -291,6 +297,39 @@ class TabletopEnv(brax_base.Env, abc.ABC):
       metrics={"success": info["success"].astype(jnp.float32)},
       info=info,
     )
+
+  def perturbation_draws(self, rng: jax.Array) -> dict[str, jax.Array]:
+    """The sizes of the perturbation ``reset(rng)`` draws, from the same keys (no physics, no
+    rendering), for robustness summaries that sort episodes by how much they were perturbed.
+
+    Unbatched; returns camera_rot_deg and camera_shift_cm (Ncam,) (each camera's offset rotation
+    angle and shift), robot_init_cm, light_tilt_deg (angle between the perturbed and the nominal key
+    light direction), light_scale (intensity factor), table_color_shift and object_color_shift (RGB
+    distance of the rendered colour from the nominal, after clipping; objects: the largest),
+    layout_offset_cm (the objects' common xy offset), all () unless said. Zeros (scale 1) for the
+    fields the perturbation leaves at nominal.
+    """
+    p = self.config.perturbation
+    _, k_robot, _, k_off, k_cam, k_light, k_col, _ = _reset_keys(rng)
+    delta = perturb.camera_deltas(k_cam, p, len(self.camera_ids))
+    base_dir = jnp.asarray(self.base_light_dir)
+    light_dir, light_scale = perturb.light(k_light, p, base_dir)
+    cos_tilt = jnp.dot(light_dir, base_dir) / (jnp.linalg.norm(light_dir) * jnp.linalg.norm(base_dir))
+    base_rgb = jnp.asarray(self.base_geom_rgb)
+    object_mask = jnp.asarray(self._object_geom_mask)
+    color_shift = jnp.linalg.norm(
+      perturb.colors(k_col, p, base_rgb, object_mask, self.table_geom) - base_rgb, axis=-1
+    )
+    return {
+      "camera_rot_deg": jnp.degrees(perturb.rotation_angle(delta[:, :3, :3])),
+      "camera_shift_cm": 100.0 * jnp.linalg.norm(delta[:, :3, 3], axis=-1),
+      "robot_init_cm": 100.0 * jnp.linalg.norm(perturb.robot_init_offset(k_robot, p)),
+      "light_tilt_deg": jnp.degrees(jnp.arccos(jnp.clip(cos_tilt, -1.0, 1.0))),
+      "light_scale": light_scale,
+      "table_color_shift": color_shift[self.table_geom],
+      "object_color_shift": jnp.max(jnp.where(object_mask, color_shift, 0.0)),
+      "layout_offset_cm": 100.0 * jnp.linalg.norm(perturb.layout_offset(k_off, p)),
+    }
 
   def step(self, state: State, action: jax.Array) -> State:
     """One control step: (7,) action -> next State (unbatched; vmap or brax wrappers batch).

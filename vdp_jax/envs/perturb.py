@@ -8,10 +8,12 @@ Defaults are all zero: the nominal task. Units: metres, radians, colours in [0, 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from typing import Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from vdp_jax.envs import rotations
 
@@ -142,3 +144,63 @@ def layout_offset(rng: jax.Array, p: Perturbation) -> jax.Array:
   """(2,) xy offset applied to every object of one episode."""
   noise = jax.random.uniform(rng, (2,), minval=-1.0, maxval=1.0) * p.layout_noise
   return jnp.asarray(p.layout_shift, jnp.float32) + noise
+
+
+def robot_init_offset(rng: jax.Array, p: Perturbation) -> jax.Array:
+  """(3,) extra initial TCP offset (m), added to the task's own initial noise."""
+  return jax.random.uniform(rng, (3,), minval=-1.0, maxval=1.0) * p.robot_init
+
+
+def rotation_angle(rot: jax.Array) -> jax.Array:
+  """(...,) rotation angle (rad) of (..., 3, 3) rotation matrices, from the trace."""
+  cos = (jnp.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0
+  return jnp.arccos(jnp.clip(cos, -1.0, 1.0))
+
+
+# Per-episode sizes of what a reset drew (TabletopEnv.perturbation_draws), by the field that
+# draws them; image_noise (per frame) and stale_calibration (no draw) have none.
+DRAWS_OF_FIELD = {
+  "camera_rot": ("camera_rot_deg",),
+  "camera_pos": ("camera_shift_cm",),
+  "robot_init": ("robot_init_cm",),
+  "light_dir": ("light_tilt_deg",),
+  "light_scale": ("light_scale",),
+  "object_color": ("object_color_shift",),
+  "table_rgb": ("table_color_shift",),
+  "table_color": ("table_color_shift",),
+  "layout_shift": ("layout_offset_cm",),
+  "layout_noise": ("layout_offset_cm",),
+}
+
+
+def recorded_draws(p: Perturbation, draws: dict) -> dict[str, list]:
+  """The draws of the fields ``p`` changes, JSON-ready: {name: per-episode list} ({} when nominal).
+
+  ``draws``: ``TabletopEnv.perturbation_draws`` over a batch of reset keys (leading axis episodes)."""
+  names = sorted({d for field in p.changed() for d in DRAWS_OF_FIELD.get(field, ())})
+  return {name: np.round(np.asarray(draws[name], np.float64), 6).tolist() for name in names}
+
+
+# The one size per episode a robustness summary sorts episodes by when a level changes several
+# fields, in this order of preference: (draw name, what of it; per-camera draws take the largest).
+DOSE_ORDER = (
+  ("camera_rot_deg", "largest camera rotation (deg)"),
+  ("camera_shift_cm", "largest camera shift (cm)"),
+  ("light_tilt_deg", "key-light tilt (deg)"),
+  ("light_scale", "light intensity change |scale - 1|"),
+  ("table_color_shift", "table colour change (RGB distance)"),
+  ("object_color_shift", "largest object colour change (RGB distance)"),
+  ("robot_init_cm", "extra initial TCP offset (cm)"),
+  ("layout_offset_cm", "object layout offset (cm)"),
+)
+
+
+def episode_dose(draws: dict[str, Sequence]) -> tuple[str, str, np.ndarray] | None:
+  """(draw name, description, (episodes,) size) of the first draw of DOSE_ORDER in ``draws`` (a
+  report's ``perturbation_draws``), or None when it has none."""
+  for name, what in DOSE_ORDER:
+    if name in draws:
+      values = np.asarray(draws[name], np.float64)
+      values = values.reshape(len(values), -1).max(axis=1)
+      return name, what, np.abs(values - 1.0) if name == "light_scale" else values
+  return None

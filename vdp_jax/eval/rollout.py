@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vdp_jax import envs
+from vdp_jax.envs import perturb
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,6 +148,19 @@ def policy_observation(
   return obs
 
 
+def reset_keys(config: EvalConfig) -> jax.Array:
+  """(num_episodes,) reset keys of an evaluation: episode i of every evaluation with the same seed
+  and episode count starts from the same key (the same layout, the same perturbation draws)."""
+  return jax.random.split(jax.random.split(jax.random.PRNGKey(config.seed))[0], config.num_episodes)
+
+
+def perturbation_draws(env: envs.TabletopEnv, config: EvalConfig) -> dict[str, list]:
+  """The report's ``perturbation_draws``: per episode, the sizes of what the resets of this
+  evaluation draw for the fields the env's perturbation changes (``envs.perturb.recorded_draws``)."""
+  draws = jax.jit(jax.vmap(env.perturbation_draws))(reset_keys(config))
+  return perturb.recorded_draws(env.config.perturbation, jax.device_get(draws))
+
+
 def make_evaluator(
   env: envs.TabletopEnv,
   policy: Any,
@@ -187,9 +201,8 @@ def make_evaluator(
       raise ValueError(
         f"evaluate: language_embedding must have shape ({text_dim},), got {language_embedding.shape}"
       )
-    key = jax.random.PRNGKey(config.seed)
-    k_reset, k_policy = jax.random.split(key)
-    state = jax.vmap(env.reset)(jax.random.split(k_reset, batch))
+    k_policy = jax.random.split(jax.random.PRNGKey(config.seed))[1]
+    state = jax.vmap(env.reset)(reset_keys(config))
     # The first observation fills the whole history (no earlier frame exists yet).
     history = {k: jnp.repeat(state.obs[k][:, None], config.num_frames, axis=1) for k in obs_keys}
     text = jnp.broadcast_to(language_embedding, (batch, text_dim))

@@ -387,7 +387,7 @@ def dose_summary(
 ) -> dict[str, Any]:
   """Per task and perturbed level with per-episode draws (`perturbation_draws`): the episodes,
   pooled over seeds finished at the level and nominally, split into `bins` equal-count bins of the
-  level's dose (`perturb.episode_dose`: e.g. the largest camera rotation). The draws depend on the
+  level's dose (`perturb.episode_dose`: e.g. the front camera's rotation). The draws depend on the
   reset seed only, so every method's bins hold the same episodes. Per method and bin: episodes,
   nominal and perturbed successes, lost and gained; and per method the permutation p that lost
   nominal successes had larger doses than kept ones (`_shift_p`)."""

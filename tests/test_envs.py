@@ -537,7 +537,7 @@ def test_recorded_draws_and_dose_pick_the_changed_fields():
   }
   assert perturb.recorded_draws(perturb.Perturbation(image_noise=0.1), draws) == {}
   name, _, dose = perturb.episode_dose(perturb.recorded_draws(camera, draws))
-  assert name == "camera_rot_deg" and dose.tolist() == [3.0, 2.0]  # the larger of the two cameras
+  assert name == "camera_rot_deg" and dose.tolist() == [1.0, 2.0]  # the front camera's (camera 0)
   name, _, dose = perturb.episode_dose(perturb.recorded_draws(perturb.Perturbation(light_scale=0.5), draws))
   assert name == "light_scale" and np.allclose(dose, [0.3, 0.2])
   assert perturb.episode_dose({}) is None

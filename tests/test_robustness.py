@@ -331,7 +331,7 @@ def test_dose_bins_count_by_hand(tmp_path):
   assert dp["p_lost_larger"] == pytest.approx(0.4, abs=0.015) and vdp["p_lost_larger"] is None
   table = (tmp_path / "robustness.md").read_text()
   assert "## Poke Cube: by perturbation size" in table
-  assert "| camera | largest camera rotation (deg): 1 / 3.33 / 5.67 / 8 | dp |" in table
+  assert "| camera | front camera rotation (deg): 1 / 3.33 / 5.67 / 8 | dp |" in table
   assert (tmp_path / "robustness_dose.png").stat().st_size > 0
 
 

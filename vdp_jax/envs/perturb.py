@@ -182,10 +182,11 @@ def recorded_draws(p: Perturbation, draws: dict) -> dict[str, list]:
 
 
 # The one size per episode a robustness summary sorts episodes by when a level changes several
-# fields, in this order of preference: (draw name, what of it; per-camera draws take the largest).
+# fields, in this order of preference: (draw name, what of it). Per-camera draws take the front
+# camera's (camera 0 of every task; the wrist camera, where there is one, rides on the hand).
 DOSE_ORDER = (
-  ("camera_rot_deg", "largest camera rotation (deg)"),
-  ("camera_shift_cm", "largest camera shift (cm)"),
+  ("camera_rot_deg", "front camera rotation (deg)"),
+  ("camera_shift_cm", "front camera shift (cm)"),
   ("light_tilt_deg", "key-light tilt (deg)"),
   ("light_scale", "light intensity change |scale - 1|"),
   ("table_color_shift", "table colour change (RGB distance)"),
@@ -201,6 +202,6 @@ def episode_dose(draws: dict[str, Sequence]) -> tuple[str, str, np.ndarray] | No
   for name, what in DOSE_ORDER:
     if name in draws:
       values = np.asarray(draws[name], np.float64)
-      values = values.reshape(len(values), -1).max(axis=1)
+      values = values.reshape(len(values), -1)[:, 0]
       return name, what, np.abs(values - 1.0) if name == "light_scale" else values
   return None

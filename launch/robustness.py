@@ -486,7 +486,7 @@ def format_dose_markdown(dose: Mapping[str, Any], methods: Sequence[str], tasks:
 
 def dose_figure(dose: Mapping[str, Any], methods: Sequence[str], tasks: Sequence[str]):
   """A panel per (task, level) with draws: successes kept (%) against the bin's median dose, a
-  line per method. None when no level has draws."""
+  line per method, each point labelled with its nominal successes. None when no level has draws."""
   panels = [(task, level, entry) for task in tasks for level, entry in dose.get(task, {}).items()]
   if not panels:
     return None
@@ -503,11 +503,20 @@ def dose_figure(dose: Mapping[str, Any], methods: Sequence[str], tasks: Sequence
       row = entry["methods"].get(method)
       if row is None:
         continue
-      points = [(b["median_dose"], 100 * b["perturbed"] / b["nominal"]) for b in row["bins"] if b["nominal"]]
+      points = [
+        (b["median_dose"], 100 * b["perturbed"] / b["nominal"], b["nominal"])
+        for b in row["bins"]
+        if b["nominal"]
+      ]
       if points:
-        xs, ys = zip(*points)
+        xs, ys, ns = zip(*points)
         ax.plot(xs, ys, "o-", color=f"C{i % 10}", label=compare.DISPLAY_NAMES.get(method, method))
+        for x, y, n in points:  # the nominal successes behind each point: few means noisy
+          ax.annotate(
+            str(n), (x, y), textcoords="offset points", xytext=(3, 3), fontsize=5, color=f"C{i % 10}"
+          )
     ax.axhline(100, color="grey", lw=0.8, ls="--")
+    ax.set_ylim(bottom=0)
     ax.set_xlabel(entry["dose"], fontsize=7)
     ax.set_ylabel("successes kept (%)", fontsize=7)
     ax.set_title(f"{compare.task_label(task)}: {level}", fontsize=8)

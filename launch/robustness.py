@@ -509,7 +509,7 @@ def dose_figure(dose: Mapping[str, Any], methods: Sequence[str], tasks: Sequence
         if b["nominal"]
       ]
       if points:
-        xs, ys, ns = zip(*points)
+        xs, ys, _ = zip(*points)
         ax.plot(xs, ys, "o-", color=f"C{i % 10}", label=compare.DISPLAY_NAMES.get(method, method))
         for x, y, n in points:  # the nominal successes behind each point: few means noisy
           ax.annotate(

@@ -310,6 +310,23 @@ def test_rotation_helpers_round_trip():
     np.testing.assert_allclose(mat, ref.reshape(3, 3), atol=1e-5)
 
 
+def test_rotation_angle_small_and_large():
+  """Angles of float32 rotation matrices (MuJoCo's, from axis-angles of known norm) to 1e-6 rad from
+  1e-3 rad to near pi; arccos of the trace alone is off by ~3e-4 rad at 1e-3 rad in float32."""
+  rng = np.random.default_rng(1)
+  angles = np.array([1e-3, 0.01, 0.087, 0.26, 1.0, 2.5, 3.1])
+  mats = []
+  for angle in angles:
+    axis = rng.normal(size=3)
+    quat, mat = np.zeros(4), np.zeros(9)
+    mujoco.mju_axisAngle2Quat(quat, axis / np.linalg.norm(axis), angle)
+    mujoco.mju_quat2Mat(mat, quat)
+    mats.append(mat.reshape(3, 3))
+  got = np.asarray(perturb.rotation_angle(jnp.asarray(np.stack(mats), jnp.float32)), np.float64)
+  error = np.abs(got - angles)
+  assert (error < 2e-6).all(), error
+
+
 def test_perturbations_are_rigid_and_zero_by_default():
   key = jax.random.PRNGKey(0)
   nominal = perturb.camera_deltas(key, perturb.Perturbation(), 2)

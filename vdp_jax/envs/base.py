@@ -303,7 +303,7 @@ class TabletopEnv(brax_base.Env, abc.ABC):
     rendering), for robustness summaries that sort episodes by how much they were perturbed.
 
     Unbatched; returns camera_rot_deg and camera_shift_cm (Ncam,) (each camera's offset rotation
-    angle and shift), robot_init_cm, light_tilt_deg (angle between the perturbed and the nominal key
+    angle and shift), robot_init_cm (before the clip to the workspace), light_tilt_deg (angle between the perturbed and the nominal key
     light direction), light_scale (intensity factor), table_color_shift and object_color_shift (RGB
     distance of the rendered colour from the nominal, after clipping; objects: the largest),
     layout_offset_cm (the objects' common xy offset), all () unless said. Zeros (scale 1) for the

@@ -152,9 +152,16 @@ def robot_init_offset(rng: jax.Array, p: Perturbation) -> jax.Array:
 
 
 def rotation_angle(rot: jax.Array) -> jax.Array:
-  """(...,) rotation angle (rad) of (..., 3, 3) rotation matrices, from the trace."""
+  """(...,) rotation angle in [0, pi] (rad) of (..., 3, 3) rotation matrices.
+
+  atan2 of sin (half the norm of the skew part's axis vector) and cos ((trace - 1) / 2): exact to
+  float32 rounding at every angle, where arccos of the trace alone loses small angles (a degree's
+  cosine differs from 1 by 1.5e-4)."""
+  axis = jnp.stack(
+    [rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0], rot[..., 1, 0] - rot[..., 0, 1]], -1
+  )
   cos = (jnp.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0
-  return jnp.arccos(jnp.clip(cos, -1.0, 1.0))
+  return jnp.arctan2(jnp.linalg.norm(axis, axis=-1) / 2.0, cos)
 
 
 # Per-episode sizes of what a reset drew (TabletopEnv.perturbation_draws), by the field that

@@ -209,6 +209,8 @@ def test_evaluate_serves_a_checkpoint_beside_the_random_baseline(tmp_path, capsy
   assert (0.5 < rot).all() and (rot <= np.degrees(0.1 * np.sqrt(3)) + 1e-4).all()
   assert (0.1 < shift).all() and (shift <= 3 * np.sqrt(3) + 1e-4).all()
   assert json.loads((out / "poke_cube_volumedp.json").read_text())["perturbation_draws"] == {}
+  printed = capsys.readouterr().out
+  assert f"camera_rot_deg median {np.median(rot):.3g} (range {rot.min():.3g} to {rot.max():.3g})" in printed
   nominal_frames = iio.imread(out / "poke_cube_volumedp.gif", index=None)
   perturbed_frames = iio.imread(perturbed / "poke_cube_volumedp.gif", index=None)
   assert nominal_frames.shape == perturbed_frames.shape

@@ -245,6 +245,14 @@ def main(argv: list[str] | None = None) -> int:
     if report.get("subgoal_rates"):
       stages = ", ".join(f"{k} {v:.3f}" for k, v in report["subgoal_rates"].items())
       print(f"  reached at least once: {stages}")
+  draws = reports[0].get("perturbation_draws") if reports else None
+  if draws:  # the same resets, so the same draws, for every policy
+    print(
+      "perturbation drawn per episode: "
+      + ", ".join(
+        f"{k} median {np.median(v):.3g} (range {np.min(v):.3g} to {np.max(v):.3g})" for k, v in draws.items()
+      )
+    )
   print(json.dumps({r["policy"]: r["success_rate"] for r in reports}))
   errors = [e for r in reports for e in r["errors"]]
   for err in errors:

@@ -39,8 +39,9 @@ made with another perturbation or episode count, naming it):
     <summary_name>.json  every record, the tables' numbers, the levels
     <summary_name>.png   grouped bars per task (levels x methods), one dot per seed
     <summary_name>_dose.png    per level, successes kept against the size of the episode's draw
-                         (the same in .md: episodes split into terciles of e.g. the camera rotation
-                         each reset drew, vdp_jax.evaluate's `perturbation_draws`)
+                         (the same in .md: episodes split into --dose_bins equal-count bins,
+                         default terciles, of e.g. the front camera's rotation each reset drew,
+                         vdp_jax.evaluate's `perturbation_draws`)
     <summary_name>_levels.png  the first rollout frame of each level (a GIF's first frame), to
                          see what each perturbation does to the images
 
@@ -672,9 +673,10 @@ def write_outputs(
   levels: Sequence[Level],
   name: str = "robustness",
   plot: bool = True,
+  dose_bins: int = 3,
 ) -> str:
   summary = summarize(records, methods, tasks, levels)
-  summary["dose"] = dose_summary(records, methods, tasks, levels)
+  summary["dose"] = dose_summary(records, methods, tasks, levels, bins=dose_bins)
   table = format_markdown(summary, methods, tasks, levels) + format_dose_markdown(
     summary["dose"], methods, tasks
   )
@@ -717,6 +719,9 @@ def main(argv: Sequence[str] | None = None, runner: compare.Runner | None = None
   parser.add_argument("--episodes", type=int, default=None, help="per evaluation (default: the run's own)")
   parser.add_argument("--summary_name", default="robustness", help="<workdir>/<name>.md/.json/.png")
   parser.add_argument("--summary_only", action="store_true", help="the table and plot of what is finished")
+  parser.add_argument(
+    "--dose_bins", type=int, default=3, help="equal-count bins of each level's per-episode draw (default 3)"
+  )
   parser.add_argument("--jax_cache", default=None, help="XLA compilation cache (default <workdir>/jax_cache)")
   args = parser.parse_args(argv)
   try:
@@ -724,6 +729,8 @@ def main(argv: Sequence[str] | None = None, runner: compare.Runner | None = None
     tasks = compare.parse_tasks(args.tasks)
     seeds = compare.parse_seeds(args.seeds)
     levels = parse_levels(args.level)
+    if args.dose_bins < 2:
+      raise ValueError(f"--dose_bins must be >= 2 (small against large draws), got {args.dose_bins}")
     if args.episodes is not None and args.episodes < 1:
       raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     # Absolute: the evaluations run from the repository root, wherever this was called from.
@@ -742,11 +749,15 @@ def main(argv: Sequence[str] | None = None, runner: compare.Runner | None = None
     except compare.Interrupted as stop:
       print(f"{stop}; run the same command to resume", file=sys.stderr)
       records = [read_point(p) for p in points]
-      write_outputs(args.workdir, records, methods, tasks, levels, args.summary_name, plot=False)
+      write_outputs(
+        args.workdir, records, methods, tasks, levels, args.summary_name, plot=False, dose_bins=args.dose_bins
+      )
       return 143
     finally:
       signal.signal(signal.SIGTERM, previous)
-  print(write_outputs(args.workdir, records, methods, tasks, levels, args.summary_name))
+  print(
+    write_outputs(args.workdir, records, methods, tasks, levels, args.summary_name, dose_bins=args.dose_bins)
+  )
   failed = [r for r in records if r["status"] == "failed"]
   for r in failed:
     print(

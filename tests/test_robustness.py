@@ -333,6 +333,14 @@ def test_dose_bins_count_by_hand(tmp_path):
   assert "## Poke Cube: by perturbation size" in table
   assert "| camera | front camera rotation (deg): 1 / 3.33 / 5.67 / 8 | dp |" in table
   assert (tmp_path / "robustness_dose.png").stat().st_size > 0
+  # --dose_bins=2 writes the two bins counted above; fewer than two is refused.
+  assert _main(tmp_path, None, "--summary_only", "--dose_bins=2") == 0
+  assert (
+    "| camera | front camera rotation (deg): 1 / 4.5 / 8 | dp | 25% (4), 0% (1) | 0.4 |"
+    in (tmp_path / "robustness.md").read_text()
+  )
+  with pytest.raises(SystemExit):
+    _main(tmp_path, None, "--summary_only", "--dose_bins=1")
 
 
 def test_reports_without_draws_get_them_from_their_reset_seed(tmp_path):

@@ -157,6 +157,8 @@ def reset_keys(config: EvalConfig) -> jax.Array:
 def perturbation_draws(env: envs.TabletopEnv, config: EvalConfig) -> dict[str, list]:
   """The report's ``perturbation_draws``: per episode, the sizes of what the resets of this
   evaluation draw for the fields the env's perturbation changes (``envs.perturb.recorded_draws``)."""
+  if not env.config.perturbation.changed():
+    return {}  # nominal: nothing drawn, nothing to compile
   draws = jax.jit(jax.vmap(env.perturbation_draws))(reset_keys(config))
   return perturb.recorded_draws(env.config.perturbation, jax.device_get(draws))
 

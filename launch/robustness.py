@@ -308,6 +308,13 @@ def run_points(
 
 
 # ----------------------------------------------------------------------------- summary
+def _index(records: Sequence[Mapping[str, Any]]) -> tuple[dict, list]:
+  """Records by (task, method, seed, level), and the sorted seeds among them."""
+  return {(r["task"], r["method"], r["seed"], r["level"]): r for r in records}, sorted(
+    {r["seed"] for r in records}
+  )
+
+
 def summarize(
   records: Sequence[Mapping[str, Any]], methods: Sequence[str], tasks: Sequence[str], levels: Sequence[Level]
 ) -> dict[str, Any]:
@@ -315,8 +322,7 @@ def summarize(
   over perturbed levels (where every perturbed level has a mean); and per perturbed level the
   episodes, pooled over the seeds finished at both levels, that succeed only nominally (`lost`) or
   only perturbed (`gained`), with the sign-test p of those."""
-  by_key = {(r["task"], r["method"], r["seed"], r["level"]): r for r in records}
-  seeds = sorted({r["seed"] for r in records})
+  by_key, seeds = _index(records)
   cells: dict[str, Any] = {}
   for task in tasks:
     cells[task] = {}
@@ -392,8 +398,7 @@ def dose_summary(
   reset seed only, so every method's bins hold the same episodes. Per method and bin: episodes,
   nominal and perturbed successes, lost and gained; and per method the permutation p that lost
   nominal successes had larger doses than kept ones (`_shift_p`)."""
-  by_key = {(r["task"], r["method"], r["seed"], r["level"]): r for r in records}
-  seeds = sorted({r["seed"] for r in records})
+  by_key, seeds = _index(records)
   out: dict[str, Any] = {}
   for task in tasks:
     out[task] = {}

@@ -322,7 +322,17 @@ def test_rotation_angle_small_and_large():
     mujoco.mju_axisAngle2Quat(quat, axis / np.linalg.norm(axis), angle)
     mujoco.mju_quat2Mat(mat, quat)
     mats.append(mat.reshape(3, 3))
-  got = np.asarray(perturb.rotation_angle(jnp.asarray(np.stack(mats), jnp.float32)), np.float64)
+  got = np.asarray(rotations.rotation_angle(jnp.asarray(np.stack(mats), jnp.float32)), np.float64)
+  error = np.abs(got - angles)
+  assert (error < 2e-6).all(), error
+  # vector_angle: a vector perpendicular to the axis and its rotated copy are the angle apart.
+  vectors = rng.normal(size=(len(angles), 3))
+  # A vector along the rotation axis does not turn: take the part perpendicular to the axis.
+  axes = np.stack([np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]) for m in mats])
+  axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+  perp = vectors - np.sum(vectors * axes, -1, keepdims=True) * axes
+  turned = np.einsum("nij,nj->ni", np.stack(mats), perp)
+  got = np.asarray(rotations.vector_angle(jnp.asarray(perp, jnp.float32), jnp.asarray(turned, jnp.float32)))
   error = np.abs(got - angles)
   assert (error < 2e-6).all(), error
 

@@ -314,17 +314,16 @@ class TabletopEnv(brax_base.Env, abc.ABC):
     delta = perturb.camera_deltas(k_cam, p, len(self.camera_ids))
     base_dir = jnp.asarray(self.base_light_dir)
     light_dir, light_scale = perturb.light(k_light, p, base_dir)
-    cos_tilt = jnp.dot(light_dir, base_dir) / (jnp.linalg.norm(light_dir) * jnp.linalg.norm(base_dir))
     base_rgb = jnp.asarray(self.base_geom_rgb)
     object_mask = jnp.asarray(self._object_geom_mask)
     color_shift = jnp.linalg.norm(
       perturb.colors(k_col, p, base_rgb, object_mask, self.table_geom) - base_rgb, axis=-1
     )
     return {
-      "camera_rot_deg": jnp.degrees(perturb.rotation_angle(delta[:, :3, :3])),
+      "camera_rot_deg": jnp.degrees(rotations.rotation_angle(delta[:, :3, :3])),
       "camera_shift_cm": 100.0 * jnp.linalg.norm(delta[:, :3, 3], axis=-1),
       "robot_init_cm": 100.0 * jnp.linalg.norm(perturb.robot_init_offset(k_robot, p)),
-      "light_tilt_deg": jnp.degrees(jnp.arccos(jnp.clip(cos_tilt, -1.0, 1.0))),
+      "light_tilt_deg": jnp.degrees(rotations.vector_angle(light_dir, base_dir)),
       "light_scale": light_scale,
       "table_color_shift": color_shift[self.table_geom],
       "object_color_shift": jnp.max(jnp.where(object_mask, color_shift, 0.0)),

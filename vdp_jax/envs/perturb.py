@@ -151,32 +151,19 @@ def robot_init_offset(rng: jax.Array, p: Perturbation) -> jax.Array:
   return jax.random.uniform(rng, (3,), minval=-1.0, maxval=1.0) * p.robot_init
 
 
-def rotation_angle(rot: jax.Array) -> jax.Array:
-  """(...,) rotation angle in [0, pi] (rad) of (..., 3, 3) rotation matrices.
-
-  atan2 of sin (half the norm of the skew part's axis vector) and cos ((trace - 1) / 2): exact to
-  float32 rounding at every angle, where arccos of the trace alone loses small angles (a degree's
-  cosine differs from 1 by 1.5e-4)."""
-  axis = jnp.stack(
-    [rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0], rot[..., 1, 0] - rot[..., 0, 1]], -1
-  )
-  cos = (jnp.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0
-  return jnp.arctan2(jnp.linalg.norm(axis, axis=-1) / 2.0, cos)
-
-
 # Per-episode sizes of what a reset drew (TabletopEnv.perturbation_draws), by the field that
 # draws them; image_noise (per frame) and stale_calibration (no draw) have none.
-DRAWS_OF_FIELD = {
-  "camera_rot": ("camera_rot_deg",),
-  "camera_pos": ("camera_shift_cm",),
-  "robot_init": ("robot_init_cm",),
-  "light_dir": ("light_tilt_deg",),
-  "light_scale": ("light_scale",),
-  "object_color": ("object_color_shift",),
-  "table_rgb": ("table_color_shift",),
-  "table_color": ("table_color_shift",),
-  "layout_shift": ("layout_offset_cm",),
-  "layout_noise": ("layout_offset_cm",),
+DRAW_OF_FIELD = {
+  "camera_rot": "camera_rot_deg",
+  "camera_pos": "camera_shift_cm",
+  "robot_init": "robot_init_cm",
+  "light_dir": "light_tilt_deg",
+  "light_scale": "light_scale",
+  "object_color": "object_color_shift",
+  "table_rgb": "table_color_shift",
+  "table_color": "table_color_shift",
+  "layout_shift": "layout_offset_cm",
+  "layout_noise": "layout_offset_cm",
 }
 
 
@@ -184,7 +171,7 @@ def recorded_draws(p: Perturbation, draws: dict) -> dict[str, list]:
   """The draws of the fields ``p`` changes, JSON-ready: {name: per-episode list} ({} when nominal).
 
   ``draws``: ``TabletopEnv.perturbation_draws`` over a batch of reset keys (leading axis episodes)."""
-  names = sorted({d for field in p.changed() for d in DRAWS_OF_FIELD.get(field, ())})
+  names = sorted({DRAW_OF_FIELD[field] for field in p.changed() if field in DRAW_OF_FIELD})
   return {name: np.round(np.asarray(draws[name], np.float64), 6).tolist() for name in names}
 
 

@@ -70,3 +70,22 @@ def quat_yaw(q):
   """Yaw (rotation about z) of (..., 4) quaternions, in (-pi, pi]."""
   w, x, y, z = jnp.moveaxis(q, -1, 0)
   return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def rotation_angle(rot):
+  """(...,) rotation angle in [0, pi] (rad) of (..., 3, 3) rotation matrices.
+
+  atan2 of sin (half the norm of the skew part's axis vector) and cos ((trace - 1) / 2): exact to
+  float32 rounding at every angle, where arccos of the trace alone loses small angles (a degree's
+  cosine differs from 1 by 1.5e-4)."""
+  axis = jnp.stack(
+    [rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0], rot[..., 1, 0] - rot[..., 0, 1]], -1
+  )
+  cos = (jnp.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0
+  return jnp.arctan2(jnp.linalg.norm(axis, axis=-1) / 2.0, cos)
+
+
+def vector_angle(a, b):
+  """(...,) angle in [0, pi] (rad) between (..., 3) vectors, by atan2 of |a x b| and a . b (exact
+  at small angles, unlike arccos of the normalised dot product)."""
+  return jnp.arctan2(jnp.linalg.norm(jnp.cross(a, b), axis=-1), jnp.sum(a * b, axis=-1))

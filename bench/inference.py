@@ -15,7 +15,7 @@ For every dtype, batch and sampler (default DDPM-100, the paper's, and DDIM-10):
   loop       ``diffusion.sample`` alone over a precomputed conditioning: num_steps denoiser passes.
 The three are separate jitted programs timed the same way, so encoder + loop ~= chunk; the JSON
 also has the largest difference between the chunk's actions and the split programs' (same rng),
-which shows the split computes the same thing. Paper size is configs/common.py
+which shows the split computes the same thing. Paper size is vdp_jax/presets.py
 ``model_config('paper')`` (one camera, two frames, 256x256, 40^3 voxels); --size=tiny is for CPU checks.
 
 Prints a table and writes JSON (--out) after every row.
@@ -36,7 +36,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from configs.common import model_config  # noqa: E402
+from vdp_jax.presets import model_config  # noqa: E402
 from vdp_jax import diffusion  # noqa: E402
 from vdp_jax.models.policy import VolumeDPModel, VolumeDPPolicy  # noqa: E402
 

@@ -86,7 +86,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from configs.common import model_config  # noqa: E402
+from vdp_jax.presets import model_config  # noqa: E402
 from vdp_jax import geometry  # noqa: E402
 from vdp_jax.models import volume as volume_lib  # noqa: E402
 from vdp_jax.models.policy import VolumeDPPolicy  # noqa: E402

@@ -25,7 +25,7 @@ import optax
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from configs.common import model_config  # noqa: E402
+from vdp_jax.presets import model_config  # noqa: E402
 from vdp_jax.models.policy import VolumeDPPolicy  # noqa: E402
 
 

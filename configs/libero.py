@@ -14,7 +14,7 @@ model, 20 steps, batch 4) for a smoke run.
 
 import ml_collections
 
-from configs import common
+from vdp_jax import presets
 
 # Volume bounds r per suite, robosuite world coordinates in metres ((xmin, ymin, zmin), (xmax,
 # ymax, zmax)). How they were chosen (Sec. III-A: "cover the objects of interest and the end
@@ -49,9 +49,9 @@ SUITES = {
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   """Locked config for `arg` = '<suite>[,tiny|,runlocal]'."""
-  suite, flags = common.parse_variant(arg, set(SUITES))
+  suite, flags = presets.parse_variant(arg, set(SUITES))
   spec = SUITES[suite]
-  c = common.train_config("tiny" if "tiny" in flags else "paper")
+  c = presets.train_config("tiny" if "tiny" in flags else "paper")
   c.name = f"libero_{suite}"
   c.model.num_cameras = 1  # agentview only (Sec. IV-A)
   c.model.volume.bounds = spec["bounds"]
@@ -61,6 +61,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.total_steps = 100_000
   c.checkpoint.every = 5000
   if "runlocal" in flags:
-    common.apply_runlocal(c)
+    presets.apply_runlocal(c)
   c.lock()
   return c

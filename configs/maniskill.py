@@ -12,7 +12,7 @@ Variants: poke_cube, place_sphere, hook_cube, stack_pyramid, insert_peg; ',tiny'
 
 import ml_collections
 
-from configs import common
+from vdp_jax import presets
 
 # Volume bounds per task, ManiSkill3 world coordinates in metres. ManiSkill's table-top scenes
 # put the table surface at z = 0 with the robot base at x = -0.615; the tasks spawn their
@@ -52,9 +52,9 @@ TASKS = {
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   """Locked config for `arg` = '<task>[,tiny|,runlocal]'."""
-  task, flags = common.parse_variant(arg, set(TASKS))
+  task, flags = presets.parse_variant(arg, set(TASKS))
   spec = TASKS[task]
-  c = common.train_config("tiny" if "tiny" in flags else "paper")
+  c = presets.train_config("tiny" if "tiny" in flags else "paper")
   c.name = f"maniskill_{task}"
   c.env_id = spec["env_id"]
   c.model.num_cameras = len(spec["cameras"])
@@ -65,6 +65,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.total_steps = 60_000
   c.checkpoint.every = 5000
   if "runlocal" in flags:
-    common.apply_runlocal(c)
+    presets.apply_runlocal(c)
   c.lock()
   return c

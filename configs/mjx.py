@@ -15,7 +15,7 @@ launch/quickstart.sh).
 
 import ml_collections
 
-from configs import common
+from vdp_jax import presets
 
 # The MJX scenes share one table-top layout (vdp_jax/envs/base.py TabletopEnv.volume_bounds):
 # the reachable TCP box of the gripper (x 0.15-0.85, y +-0.35, z up to 0.40) extended 2 cm below
@@ -35,9 +35,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   """Locked config for `arg` = '<task>[,tiny|,runlocal|,quickstart]'."""
   parts = [p.strip() for p in (arg or "").split(",") if p.strip()]
   quickstart = "quickstart" in parts
-  task, flags = common.parse_variant(",".join(p for p in parts if p != "quickstart"), set(TASKS))
+  task, flags = presets.parse_variant(",".join(p for p in parts if p != "quickstart"), set(TASKS))
   cameras = TASKS[task]
-  c = common.train_config("tiny" if ("tiny" in flags or quickstart) else "paper")
+  c = presets.train_config("tiny" if ("tiny" in flags or quickstart) else "paper")
   c.name = f"mjx_{task}"
   c.model.num_cameras = len(cameras)
   c.model.volume.bounds = BOUNDS
@@ -74,6 +74,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.eval.episodes = 16
     c.eval.videos = 4
   if "runlocal" in flags:
-    common.apply_runlocal(c)
+    presets.apply_runlocal(c)
   c.lock()
   return c

@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from configs.common import model_config
 from vdp_jax.models.methods import make_policy
+from vdp_jax.presets import model_config
 
 FIXTURE = pathlib.Path(__file__).parent / "fixtures" / "policy_reference.json"
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs.common import model_config
+from vdp_jax.presets import model_config
 from vdp_jax.models import tokens as tokens_lib
 from vdp_jax.models import volume as volume_lib
 from vdp_jax.models.policy import VolumeDPPolicy

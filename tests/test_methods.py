@@ -8,7 +8,7 @@ import optax
 import pytest
 from jax.test_util import check_grads
 
-from configs.common import model_config
+from vdp_jax.presets import model_config
 from vdp_jax.models import image_encoders, methods, unet1d
 from vdp_jax.models.policy import VolumeDPPolicy
 

@@ -6,7 +6,7 @@ import numpy as np
 import optax
 import pytest
 
-from configs.common import model_config
+from vdp_jax.presets import model_config
 from vdp_jax.models.policy import VolumeDPPolicy
 
 # conftest.py compiles at XLA:CPU backend optimisation level 0; a program that runs for long is

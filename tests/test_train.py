@@ -97,7 +97,7 @@ class _LinearPolicy:
 
 
 def _toy_config():
-  from configs import common
+  from vdp_jax import presets as common
 
   c = common.train_config("tiny")
   c.total_steps = 10

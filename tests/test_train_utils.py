@@ -19,7 +19,7 @@ from data_fixtures import TEXT_DIM, fake_embed, make_episode
 
 # The smallest VolumeDP that runs every code path (16x16 images, a 4^3 volume, one decoder block).
 MICRO_CONFIG = """
-from configs import common
+from vdp_jax import presets as common
 
 def get_config(arg=None):
   c = common.train_config("tiny")

@@ -326,7 +326,7 @@ def train(
   """Trains (or resumes) a run; returns {"step", "metrics" (last logged), "stopped" reason}.
 
   Args:
-    config: a train config (configs/common.py `train_config` fields).
+    config: a train config (vdp_jax/presets.py `train_config` fields).
     workdir: run directory; an existing checkpoint there is resumed.
     stop_at_step: stop early at this step (checkpointed); None: config.total_steps.
     evaluator: optional object with `run(step, params) -> dict of scalars` (default: an MJX

@@ -53,7 +53,7 @@ AGENTVIEW_POS = {
 EYE_IN_HAND_OFFSET = np.array(
   [[0.0, -1.0, 0.0, 0.05], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, -0.097], [0.0, 0.0, 0.0, 1.0]]
 )
-# Table-top workspace in robosuite world coordinates (configs/common.py default).
+# Table-top workspace in robosuite world coordinates (vdp_jax/presets.py default).
 DEFAULT_VOLUME_BOUNDS = ((-0.3, -0.3, 0.85), (0.3, 0.3, 1.25))
 
 

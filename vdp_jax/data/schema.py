@@ -33,6 +33,23 @@ ACTION_DIM = 7
 # Text embedding width of the default frozen encoder (all-MiniLM-L6-v2).
 DEFAULT_TEXT_DIM = 384
 
+# Keys of the batched observation a policy reads (B batch, T = obs_horizon frames oldest first,
+# Ncam cameras in the config's camera order), stacked from the RLDS step keys above by the data
+# pipeline, the MJX evaluator and the policy server alike.
+IMAGES = "images"  # uint8 (B, T, Ncam, H, W, 3), from image_<cam>
+INTRINSICS = "intrinsics"  # float32 (B, T, Ncam, 3, 3), from intrinsics_<cam>
+EXTRINSICS = "extrinsics"  # float32 (B, T, Ncam, 4, 4), from extrinsics_<cam>
+STATE = "state"  # float32 (B, T, 8)
+LANGUAGE_EMBEDDING = "language_embedding"  # float32 (B, D)
+DEPTH = "depth"  # float32 (B, T, Ncam, H, W) metres, from depth_<cam>; GT-depth ablation only
+# What every method reads; a method adds its own (DEPTH) through its observation keys.
+POLICY_OBS_KEYS = (IMAGES, INTRINSICS, EXTRINSICS, STATE, LANGUAGE_EMBEDDING)
+# Training targets beside the observation in a batch.
+ACTIONS = "actions"  # float32 (B, Ha, 7), env units
+ACTION_PAD_MASK = "action_pad_mask"  # bool (B, Ha): False past an episode's end
+AUX_POINTS = "aux_points"  # float32 (B, K, 3): where the gripper state changes (Sec. III-B)
+AUX_POINTS_VALID = "aux_points_valid"  # bool (B, K)
+
 _CAMERA_KEY = re.compile(r"^image_(.+)$")
 _STEP_FLAGS = ("is_first", "is_last", "is_terminal")
 _STEP_SCALARS = ("reward", "discount")

@@ -276,7 +276,7 @@ POLICIES = {
 
 
 def make_policy(model_config: ml_collections.ConfigDict, norm_stats: Mapping[str, Any] | None = None):
-  """The policy object for ``model_config.method`` (configs/common.py model_config).
+  """The policy object for ``model_config.method`` (vdp_jax/presets.py model_config).
 
   Args:
     model_config: the model config (``config.model``). A config saved before the ``method`` field

@@ -8,7 +8,7 @@
 `VolumeDPModel` is the Flax module (parameters are a pytree); `VolumeDPPolicy` wraps it with the
 three functions users call:
 
-    policy = VolumeDPPolicy(config)                    # config: configs/common.py model_config
+    policy = VolumeDPPolicy(config)                    # config: vdp_jax/presets.py model_config
     params = policy.init(rng)
     loss, metrics = policy.compute_loss(params, batch, rng)
     actions = policy.sample_actions(params, obs, rng)  # (B, action_horizon, 7), env units
@@ -77,7 +77,7 @@ ABLATION_OPTIONS = {
 
 @dataclasses.dataclass(frozen=True)
 class Ablation:
-  """The validated ``config.ablation`` fields (configs/common.py); defaults are the full model."""
+  """The validated ``config.ablation`` fields (vdp_jax/presets.py); defaults are the full model."""
 
   representation: str = "volume"
   token_selection: str = "learned"
@@ -329,7 +329,7 @@ class VolumeDPPolicy:
   """VolumeDP with its diffusion schedule and normalisation: init / compute_loss / sample_actions.
 
   Attributes:
-    config: model config (configs/common.py `model_config`).
+    config: model config (vdp_jax/presets.py `model_config`).
     norm_stats: optional {"action": {"min", "max"}, "state": {"min", "max"}} from the data
       pipeline; saved with checkpoints so a policy serves on its own.
   """

@@ -15,7 +15,7 @@ class-balanced BCE between the mask and the probability that some token selects 
 The paper says only "a binary cross-entropy loss encourages high weights in these regions
 and low weights elsewhere"; the exact formulation below is ours (see ``aux_bce_loss``).
 
-Ablations of Table IV reuse these parts (configs/common.py ``ablation``): (b) the same
+Ablations of Table IV reuse these parts (vdp_jax/presets.py ``ablation``): (b) the same
 learner over the views' 2D feature maps (``conv_rank=2``) with the mask projected into the
 views (``proprio_mask_image``); (c, d, e) ``VoxelTokenSelector`` (random voxels, a coarse
 average-pooled grid, the voxels richest in ground-truth depth points); (h)

@@ -1,4 +1,4 @@
-"""Shared defaults for every vdp_jax config (big_vision style: plain ConfigDicts).
+"""Model and training presets: every field of a vdp_jax config, with its default (plain ConfigDicts).
 
 `model_config(size)` returns the VolumeDP model fields; task configs (libero.py, maniskill.py,
 mjx.py) start from it and override bounds, cameras and image size.

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vdp_jax.models.methods import make_policy
+from vdp_jax.models import make_policy
 from vdp_jax.presets import model_config
 
 FIXTURE = pathlib.Path(__file__).parent / "fixtures" / "policy_reference.json"

@@ -24,7 +24,7 @@ import pytest
 from vdp_jax.presets import model_config
 from vdp_jax.models import tokens as tokens_lib
 from vdp_jax.models import volume as volume_lib
-from vdp_jax.models.policy import VolumeDPPolicy
+from vdp_jax.models import make_policy
 
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
@@ -55,7 +55,7 @@ ABLATIONS = {
 
 def _lower(name):
   """(policy, abstract params, lowered program, its arguments) of one ablation."""
-  policy = VolumeDPPolicy(tiny_config(**ABLATIONS[name]))
+  policy = make_policy(tiny_config(**ABLATIONS[name]))
   batch = jax.tree.map(jnp.asarray, policy.fake_batch(batch_size=2))
   policy.check_obs({k: batch[k] for k in policy.obs_keys})
   shapes = jax.eval_shape(policy.init, jax.random.key(0))
@@ -122,7 +122,9 @@ def test_ablation_init_loss_grads_and_sampling(ablation_runs, name):
   elif name in ("c_random", "d_coarse", "e_depth", "h_conv"):
     # No learned weights: no aux BCE and no Fig. 4 weights.
     assert set(metrics) == {"diffusion_loss"}
-    assert not hasattr(policy, "token_weights")
+    assert not policy.has_token_weights and policy.token_voxel_centers is None
+    with pytest.raises(ValueError, match="no learned token weights"):
+      policy.token_weights(None, policy.fake_obs(1))
   if name == "g_concat":
     assert params["single_token"]["kernel"].shape == ((n + 2) * d, d)
     assert "aux_loss" in metrics
@@ -145,20 +147,20 @@ def test_ablation_init_loss_grads_and_sampling(ablation_runs, name):
 )
 def test_unknown_ablation_value_names_field_and_options(field, value, options):
   with pytest.raises(ValueError, match=rf"config\.ablation\.{field}: unknown value '{value}'.*{options}"):
-    VolumeDPPolicy(tiny_config(**{field: value}))
+    make_policy(tiny_config(**{field: value}))
 
 
 def test_incompatible_ablations_are_rejected():
   with pytest.raises(ValueError, match=r"coarse_grid.*dividing grid_shape \(6, 6, 6\)"):
-    VolumeDPPolicy(tiny_config(token_selection="coarse", coarse_grid=(4, 4, 4)))
+    make_policy(tiny_config(token_selection="coarse", coarse_grid=(4, 4, 4)))
   with pytest.raises(ValueError, match=r"token_selection='random'.*representation 'volume'"):
-    VolumeDPPolicy(tiny_config(representation="image", token_selection="random"))
+    make_policy(tiny_config(representation="image", token_selection="random"))
   with pytest.raises(ValueError, match=r"conditioning='conv'"):
-    VolumeDPPolicy(tiny_config(conditioning="conv", token_selection="depth"))
+    make_policy(tiny_config(conditioning="conv", token_selection="depth"))
 
 
 def test_depth_ablation_needs_the_depth_key():
-  policy = VolumeDPPolicy(tiny_config(token_selection="depth"))
+  policy = make_policy(tiny_config(token_selection="depth"))
   obs = policy.fake_obs(batch_size=1)
   assert "depth" in obs and obs["depth"].dtype == np.float32
   del obs["depth"]
@@ -166,7 +168,7 @@ def test_depth_ablation_needs_the_depth_key():
     policy.check_obs(obs)
   with pytest.raises(ValueError, match="depth"):
     policy.sample_actions(None, obs, jax.random.key(0))
-  assert "depth" not in VolumeDPPolicy(tiny_config()).obs_spec()
+  assert "depth" not in make_policy(tiny_config()).obs_spec()
 
 
 # ------------------------------------------------------------------------------ numerics

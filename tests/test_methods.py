@@ -1,5 +1,5 @@
 """Baselines as configurations (issue 6): make_policy, Diffusion Policy's U-Net-1D and spatial
-softmax, and every method through VolumeDPPolicy's interface (loss, gradients, sampling)."""
+softmax, and every method through the policy core's interface (loss, gradients, sampling)."""
 
 import jax
 import jax.numpy as jnp
@@ -9,8 +9,8 @@ import pytest
 from jax.test_util import check_grads
 
 from vdp_jax.presets import model_config
-from vdp_jax.models import image_encoders, methods, unet1d
-from vdp_jax.models.policy import VolumeDPPolicy
+from vdp_jax.models import image_encoders, unet1d
+from vdp_jax.models import METHODS, Method, Policy, make_policy, register_method
 
 
 def _config(method: str):
@@ -125,22 +125,72 @@ def test_unet1d_shape_film_and_horizon():
 
 # ----------------------------------------------------------------------------- make_policy
 def test_make_policy_dispatch_and_unknown_method():
-  assert type(methods.make_policy(model_config("tiny"))) is VolumeDPPolicy
-  for name, cls in methods.POLICIES.items():
-    policy = methods.make_policy(_config(name), norm_stats=None)
-    assert type(policy) is cls and policy.config.method == name and policy.norm_stats is None
-    assert hasattr(policy, "token_weights") == (name in ("volumedp", "bc"))
+  assert make_policy(model_config("tiny")).method.name == "volumedp"
+  assert set(METHODS) == {"volumedp", "bc", "diffusion_policy", "dit_block_policy"}
+  for name in METHODS:
+    policy = make_policy(_config(name), norm_stats=None)
+    assert type(policy) is Policy and policy.method.name == name and policy.norm_stats is None
+    assert policy.has_token_weights == (name in ("volumedp", "bc"))
+    assert (policy.token_voxel_centers is not None) == policy.has_token_weights
   with pytest.raises(ValueError, match=r"config.model.method.*'diffusion_policy'"):
-    methods.make_policy(_config("gail"))
+    make_policy(_config("gail"))
+
+
+def test_a_registered_method_is_one_class():
+  """A new method is an encoder, a head and a name: the core does the rest (here a linear head on
+  the mean state, trained by regression)."""
+  import flax.linen as nn
+
+  from vdp_jax.models.methods import Aux
+
+  class MeanState(nn.Module):
+    @nn.compact
+    def __call__(self, obs, state):
+      return nn.Dense(4, name="summary")(state), Aux()
+
+  class Linear(nn.Module):
+    def condition(self, cond):
+      return cond
+
+    @nn.compact
+    def __call__(self, actions, timesteps, cond):
+      del timesteps
+      return actions + nn.Dense(actions.shape[1] * actions.shape[2], name="out")(cond).reshape(actions.shape)
+
+  @register_method
+  class _Probe(Method):
+    name = "probe_regression"
+    objective = "regression"
+
+    def encoder(self):
+      return MeanState()
+
+    def head(self):
+      return Linear()
+
+  try:
+    c = _config("probe_regression")
+    policy = make_policy(c)
+    params = policy.init(_key(0))
+    assert set(params) == {"summary", "out"}
+    batch = policy.fake_batch(2)
+    loss, metrics = policy.compute_loss(params, batch, _key(1))
+    assert set(metrics) == {"bc_loss"} and np.isfinite(float(loss))
+    actions = policy.sample_actions(params, batch, _key(2))
+    assert actions.shape == (2, c.action_horizon, c.action_dim)
+    with pytest.raises(ValueError, match="registered twice"):
+      register_method(type("_Other", (Method,), {"name": "probe_regression"}))
+  finally:
+    METHODS.pop("probe_regression", None)
 
 
 def test_2d_baselines_reject_volumedp_ablations():
   c = _config("dit_block_policy")
   c.ablation.conditioning = "concat"
   with pytest.raises(ValueError, match="config.ablation"):
-    methods.make_policy(c)
+    make_policy(c)
   c.method = "bc"  # same encoder as VolumeDP: its ablations apply
-  assert isinstance(methods.make_policy(c), methods.BCPolicy)
+  assert make_policy(c).method.objective == "regression"
 
 
 def test_diffusion_policy_rejects_horizon_the_unet_cannot_halve():
@@ -148,13 +198,13 @@ def test_diffusion_policy_rejects_horizon_the_unet_cannot_halve():
   c.action_horizon = 6
   c.unet.down_dims = (8, 16, 32)
   with pytest.raises(ValueError, match="action_horizon"):
-    methods.make_policy(c)
+    make_policy(c)
 
 
 # ----------------------------------------------------------------------------- every method
 @pytest.mark.parametrize("method", ["dit_block_policy", "bc"])
 def test_method_loss_gradients_and_sampling(method):
-  policy = methods.make_policy(_config(method))
+  policy = make_policy(_config(method))
   batch = policy.fake_batch(batch_size=2)
   policy.check_obs(batch)
   # Two copies of one observation: the samples then differ only by the sampler's noise.
@@ -186,7 +236,7 @@ def test_diffusion_policy_trains_and_samples():
   """Init, then 40 Adam steps on one fixed batch of 2 with 4 fixed (noise, step) draws (as
   tests/test_policy.py), then sampling, in one compiled program: gradients reach the image encoder
   and the U-Net, and the loss falls below 30% of its start."""
-  policy = methods.make_policy(_config("diffusion_policy"))
+  policy = make_policy(_config("diffusion_policy"))
   batch = jax.tree.map(jnp.asarray, policy.fake_batch(batch_size=2, seed=3))
   draws = jax.random.split(jax.random.key(7), 4)
   tx = optax.adam(1e-2)

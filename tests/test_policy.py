@@ -7,7 +7,7 @@ import optax
 import pytest
 
 from vdp_jax.presets import model_config
-from vdp_jax.models.policy import VolumeDPPolicy
+from vdp_jax.models import Aux, make_policy
 
 # conftest.py compiles at XLA:CPU backend optimisation level 0; a program that runs for long is
 # compiled with full optimisation instead (these options override XLA_FLAGS for one compile).
@@ -16,7 +16,7 @@ FULL_OPTIMIZATION = {"xla_backend_optimization_level": 3, "xla_llvm_disable_expe
 
 @pytest.fixture(scope="module")
 def tiny():
-  policy = VolumeDPPolicy(model_config("tiny"))
+  policy = make_policy(model_config("tiny"))
   params = policy.init(jax.random.key(0))
   return policy, params
 
@@ -48,7 +48,7 @@ def test_norm_stats_map_actions_into_env_units():
     "action": {"min": np.full(7, -0.05), "max": np.full(7, 0.05)},
     "state": {"min": np.full(8, -1.0), "max": np.full(8, 1.0)},
   }
-  policy = VolumeDPPolicy(c, norm_stats=stats)
+  policy = make_policy(c, norm_stats=stats)
   params = policy.init(jax.random.key(0))
   obs = policy.fake_obs(batch_size=1)
   actions = np.asarray(policy.sample_actions(params, obs, jax.random.key(3), num_steps=4, sampler="ddim"))
@@ -63,7 +63,7 @@ def test_constant_action_dimensions_come_out_constant():
   low = np.array([-0.02, -0.02, -0.02, 0.0, 0.0, -0.15, 1.0])
   high = np.array([0.02, 0.02, 0.02, 0.0, 0.0, 0.15, 1.0])
   stats = {"action": {"min": low, "max": high}, "state": {"min": np.full(8, -1.0), "max": np.full(8, 1.0)}}
-  policy = VolumeDPPolicy(c, norm_stats=stats)
+  policy = make_policy(c, norm_stats=stats)
   params = policy.init(jax.random.key(0))
   actions = np.asarray(
     policy.sample_actions(
@@ -139,7 +139,7 @@ def test_bounds_min_not_below_max_rejected():
   c = model_config("tiny")
   c.volume.bounds = ((0.0, -0.3, 0.8), (0.0, 0.3, 1.2))  # x: min == max
   with pytest.raises(ValueError, match="bounds"):
-    VolumeDPPolicy(c)
+    make_policy(c)
 
 
 def test_unexpected_image_size_is_named(tiny):
@@ -156,7 +156,7 @@ def test_unexpected_image_size_is_named(tiny):
 def test_paper_config_builds_abstractly():
   """The paper configuration (40^3 voxels, C=32, N=200, width 512, 256x256, 2 frames) builds."""
   c = model_config("paper")
-  policy = VolumeDPPolicy(c)
+  policy = make_policy(c)
   shapes = jax.eval_shape(policy.init, jax.random.key(0))
   n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
   assert n_params > 1_000_000
@@ -172,7 +172,7 @@ def test_bfloat16_compute_tracks_float32_loss_and_gradients(tiny):
   def loss_and_grads(dtype):
     c = model_config("tiny")
     c.dtype = dtype
-    policy = VolumeDPPolicy(c)
+    policy = make_policy(c)
     grad_fn = jax.jit(jax.value_and_grad(lambda p: policy.compute_loss(p, batch, jax.random.key(1))[0]))
     return grad_fn(params)
 
@@ -193,7 +193,7 @@ def test_aux_tool_offset_marks_the_tool_end_too():
   """tokens.aux_tool_offset (our extension): the aux mask is the union of the balls around the
   eef and around eef + offset (axis-angle 0 here, so the offset is a world offset), by a count."""
   c = model_config("tiny")
-  policy = VolumeDPPolicy(c)
+  policy = make_policy(c)
   batch = dict(policy.fake_batch(batch_size=1))
   batch.pop("aux_points", None), batch.pop("aux_points_valid", None)
   lo, hi = np.asarray(c.volume.bounds, np.float64)
@@ -204,16 +204,16 @@ def test_aux_tool_offset_marks_the_tool_end_too():
   grid = tuple(c.volume.grid_shape)
   weights = jnp.full((1, c.tokens.num_tokens) + grid, 1.0 / np.prod(grid))
   offset = tuple(float(x) for x in 0.4 * (hi - lo))
-  centers = np.asarray(policy.voxel_centers, np.float64).reshape(-1, 3)
+  centers = np.asarray(policy.token_voxel_centers, np.float64).reshape(-1, 3)
   radius = 1.5 * float(np.max((hi - lo) / np.array(grid)))
   with c.unlocked():
     c.tokens.aux_radius = radius
   near_eef = np.linalg.norm(centers - eef, axis=-1) <= radius
   near_tool = np.linalg.norm(centers - (eef + np.array(offset)), axis=-1) <= radius
-  _, plain = VolumeDPPolicy(c)._aux_loss(batch, weights)
+  _, plain = make_policy(c).method.aux_loss(batch, Aux(token_weights=weights))
   with c.unlocked():
     c.tokens.aux_tool_offset = offset
-  _, tool = VolumeDPPolicy(c)._aux_loss(batch, weights)
+  _, tool = make_policy(c).method.aux_loss(batch, Aux(token_weights=weights))
   assert near_tool.any() and not (near_eef & near_tool).any()
   np.testing.assert_allclose(float(plain["aux_mask_fraction"]), near_eef.mean(), rtol=1e-6)
   np.testing.assert_allclose(float(tool["aux_mask_fraction"]), (near_eef | near_tool).mean(), rtol=1e-6)

@@ -47,13 +47,13 @@ def test_eight_devices_match_one_device(micro):
     import importlib.util, json
     import jax, jax.numpy as jnp, numpy as np
     from vdp_jax import sharding, trainer
-    from vdp_jax.models.policy import VolumeDPPolicy
+    from vdp_jax.models import make_policy
     assert jax.device_count() == 8, jax.devices()
 
     spec = importlib.util.spec_from_file_location("micro", {micro["config"]!r})
     module = importlib.util.module_from_spec(spec); spec.loader.exec_module(module)
     config = module.get_config()
-    policy = VolumeDPPolicy(config.model)
+    policy = make_policy(config.model)
     batch = policy.fake_batch(8, seed=3)  # one global batch of 8, one row per device
     rng = jax.random.key(7)
     mesh1 = sharding.make_mesh(jax.devices()[:1])

@@ -58,8 +58,10 @@ def test_mass_near_matches_a_float64_loop():
 class _TokenAtTheTcp:
   """Token 0: all weight on the voxel nearest the TCP of the last observed frame; token 1: uniform."""
 
+  has_token_weights = True
+
   def __init__(self, centers):
-    self.voxel_centers = self.centers = jnp.asarray(centers)  # (X, Y, Z, 3)
+    self.token_voxel_centers = self.centers = jnp.asarray(centers)  # (X, Y, Z, 3)
 
   def token_weights(self, params, obs):
     del params
@@ -107,12 +109,17 @@ def test_expert_states_through_a_stand_in_policy():
 
 def test_bad_policies_and_steps_are_named():
   env = envs.make("poke_cube", image_hw=(16, 16))
-  with pytest.raises(ValueError, match="has no spatial tokens"):
-    token_focus.make_token_focus(env, object(), 2, (0,), 0.1)
+  from vdp_jax.models import make_policy
+  from vdp_jax.presets import model_config
+
+  baseline = model_config("tiny")
+  baseline.method = "dit_block_policy"
+  with pytest.raises(ValueError, match="has no learned spatial tokens"):
+    token_focus.make_token_focus(env, make_policy(baseline), 2, (0,), 0.1)
   with pytest.raises(ValueError, match=r"expected control steps in \[0, 60\)"):
     token_focus.make_token_focus(env, _TokenAtTheTcp(np.zeros((1, 1, 1, 3))), 2, (60,), 0.1)
   image_ablation = _TokenAtTheTcp(np.zeros((1, 1, 1, 3)))
-  image_ablation.ablation = type("Ablation", (), {"representation": "image"})()
+  image_ablation.token_voxel_centers = None  # as the image representation's policy (Table IV b)
   with pytest.raises(ValueError, match="weigh image pixels"):
     token_focus.make_token_focus(env, image_ablation, 2, (0,), 0.1)
   assert token_focus.default_steps(80) == (0, 20, 40, 60) and token_focus.default_steps(6) == (0, 1, 3, 4)

@@ -4,7 +4,7 @@ Layout of `<workdir>/checkpoints/<step>/`:
     state/        TrainState (step, params, opt_state, ema_params), sharded tensorstore arrays
     config/       the run's full config as JSON
     norm_stats/   the action / state min-max statistics the policy normalises with
-so `load_policy(<workdir>/checkpoints)` rebuilds a serving `VolumeDPPolicy` from the directory
+so `load_policy(<workdir>/checkpoints)` rebuilds a serving policy from the directory
 alone, without the dataset or the config file.
 
 Crash safety: orbax writes each step into a temporary directory and renames it to `<step>` only
@@ -152,50 +152,103 @@ class Checkpointer:
     self.manager.close()
 
 
+def _step_and_manager_dir(directory: str | os.PathLike, step: int | None) -> tuple[str, int | None]:
+  """(the directory of orbax steps, step): a path to one step's directory (``.../checkpoints/3000``)
+  is accepted for its parent and that step."""
+  path = os.path.abspath(os.fspath(directory))
+  name = os.path.basename(path)
+  if name.isdigit() and all(os.path.isdir(os.path.join(path, item)) for item in ("state", "config")):
+    if step is not None and step != int(name):
+      raise ValueError(f"{path} is the checkpoint of step {name}, but step={step} was asked for")
+    return os.path.dirname(path), int(name)
+  return path, step
+
+
+def _missing_checkpoint_error(directory: str) -> FileNotFoundError:
+  """The error for a directory holding no finished checkpoint, saying what it holds instead."""
+  if not os.path.isdir(directory):
+    return FileNotFoundError(f"checkpoint directory {directory} does not exist")
+  entries = sorted(os.listdir(directory))
+  unfinished = [e for e in entries if "tmp" in e]
+  if unfinished:
+    return FileNotFoundError(
+      f"no finished checkpoint in {directory}: only unfinished saves ({', '.join(unfinished)}), left by a "
+      f"run stopped while saving; resume training to write a complete one"
+    )
+  return FileNotFoundError(
+    f"no checkpoint in {directory} (expected step directories such as 1000/ with state/, config/ and "
+    f"norm_stats/ inside, as <workdir>/checkpoints holds; found {entries[:5] or 'nothing'})"
+  )
+
+
 def read_config(
   directory: str | os.PathLike, step: int | None = None
 ) -> tuple[ml_collections.ConfigDict, dict, int]:
-  """(config, norm_stats, step) stored with a checkpoint, without touching the arrays."""
-  manager = ocp.CheckpointManager(
-    os.path.abspath(os.fspath(directory)),
-    item_names=ITEMS,
-    options=ocp.CheckpointManagerOptions(read_only=True),
-  )
-  step = manager.latest_step() if step is None else step
-  if step is None:
-    raise FileNotFoundError(f"no checkpoint in {directory}")
-  out = manager.restore(
-    step, args=ocp.args.Composite(config=ocp.args.JsonRestore(), norm_stats=ocp.args.JsonRestore())
-  )
-  manager.close()
-  return ml_collections.ConfigDict(out["config"]), dict(out["norm_stats"]), int(step)
+  """(config, norm_stats, step) stored with a checkpoint, without touching the arrays.
+
+  Args:
+    directory: `<workdir>/checkpoints` (or one step's directory inside it).
+    step: which step (default: the latest finished one).
+
+  Raises:
+    FileNotFoundError: naming the directory, when it holds no finished checkpoint (or not `step`).
+  """
+  directory, step = _step_and_manager_dir(directory, step)
+  if not os.path.isdir(directory):
+    raise _missing_checkpoint_error(directory)
+  manager = ocp.CheckpointManager(directory, item_names=ITEMS, options=ocp.CheckpointManagerOptions(read_only=True))
+  try:
+    steps = list(manager.all_steps())
+    step = manager.latest_step() if step is None else step
+    if step is None:
+      raise _missing_checkpoint_error(directory)
+    if step not in steps:
+      raise FileNotFoundError(f"no checkpoint of step {step} in {directory}; its steps are {sorted(steps)}")
+    out = manager.restore(
+      step, args=ocp.args.Composite(config=ocp.args.JsonRestore(), norm_stats=ocp.args.JsonRestore())
+    )
+  finally:
+    manager.close()
+  return ml_collections.ConfigDict(out["config"]), dict(out["norm_stats"] or {}), int(step)
 
 
 def load_policy(directory: str | os.PathLike, step: int | None = None, use_ema: bool = True):
   """A serving policy from a checkpoint directory alone: (policy, params, config).
 
-  The policy class follows the saved ``config.model.method`` (VolumeDP or a baseline).
+  Restores the parameters only (the EMA copy by default; the raw ones where a checkpoint holds
+  no EMA copy or ``use_ema`` is False), with the config and normalisation statistics saved beside
+  them: no optimiser state is built or read. The policy follows the saved ``config.model.method``.
 
   Args:
-    directory: `<workdir>/checkpoints` (or a directory of orbax steps like it).
-    step: which step (default: the latest).
+    directory: `<workdir>/checkpoints` (or one step's directory inside it).
+    step: which step (default: the latest finished one).
     use_ema: return the EMA parameters (what evaluation uses) instead of the raw ones.
+
+  Raises:
+    FileNotFoundError: the directory holds no finished checkpoint (message says what it holds).
   """
-  from vdp_jax import sharding as sharding_lib  # pylint: disable=import-outside-toplevel
-  from vdp_jax import trainer  # pylint: disable=import-outside-toplevel
-  from vdp_jax.models import methods  # pylint: disable=import-outside-toplevel
+  from vdp_jax.models import make_policy  # pylint: disable=import-outside-toplevel
 
   config, norm_stats, step = read_config(directory, step)
-  policy = methods.make_policy(config.model, norm_stats=norm_stats or None)
-  tx, _ = trainer.make_optimizer(config)
-  mesh = sharding_lib.make_mesh(jax.local_devices()[:1])
-  with config.unlocked():
-    config.sharding.fsdp = False  # one device here, whatever the training run used
-  abstract, _ = trainer.abstract_train_state(policy, tx, mesh, config)
-  ckpt = Checkpointer(directory, keep_best=0, async_save=False)
-  state, _, _ = ckpt.restore(abstract, step)
-  ckpt.close()
-  return policy, (state.ema_params if use_ema else state.params), config
+  directory, _ = _step_and_manager_dir(directory, step)
+  policy = make_policy(config.model, norm_stats=norm_stats or None)
+  device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+  abstract = jax.tree.map(
+    lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=device), jax.eval_shape(policy.init, jax.random.key(0))
+  )
+  state_dir = os.path.join(directory, str(step), "state")
+  with ocp.PyTreeCheckpointer() as reader:
+    saved = set(reader.metadata(state_dir).item_metadata.tree)
+    name = "ema_params" if use_ema and "ema_params" in saved else "params"
+    restored = reader.restore(
+      state_dir,
+      args=ocp.args.PyTreeRestore(
+        item={name: abstract},
+        restore_args={name: ocp.checkpoint_utils.construct_restore_args(abstract)},
+        partial_restore=True,
+      ),
+    )
+  return policy, restored[name], config
 
 
 class PreemptionGuard:

@@ -367,9 +367,9 @@ def train(
     log.warning(warning)
 
   # Model and optimiser.
-  from vdp_jax.models import methods  # pylint: disable=import-outside-toplevel
+  from vdp_jax.models import make_policy  # pylint: disable=import-outside-toplevel
 
-  policy = methods.make_policy(config.model, norm_stats=norm_stats)  # config.model.method
+  policy = make_policy(config.model, norm_stats=norm_stats)  # config.model.method
   tx, schedule = trainer.make_optimizer(config)
 
   # State: born sharded, or restored onto the same shardings.

@@ -89,21 +89,22 @@ def make_token_focus(
   evaluator does) and measures its token weights near ``env.focus_points`` of step t.
 
   Args:
-    policy: an object with ``token_weights(params, obs) -> (B, N, X, Y, Z)`` and the world centres
-      of those voxels ``voxel_centers`` (X, Y, Z, 3) (VolumeDP and its learned-token ablations).
+    policy: a `vdp_jax.models.Policy` (or an object like it) with ``has_token_weights``,
+      ``token_weights(params, obs) -> (B, N, X, Y, Z)`` and the world centres of those voxels
+      ``token_voxel_centers`` (X, Y, Z, 3): VolumeDP and its learned-token ablations.
     steps: control steps, each in [0, env.episode_length).
   """
-  if not hasattr(policy, "token_weights"):
+  if not policy.has_token_weights:
     raise ValueError(
-      f"token focus: {type(policy).__name__} has no spatial tokens (a 2D baseline or a token-selection "
+      f"token focus: {policy!r} has no learned spatial tokens (a 2D baseline or a token-selection "
       "ablation); it needs a VolumeDP policy with learned token weights"
     )
-  if getattr(getattr(policy, "ablation", None), "representation", "volume") != "volume":
+  if policy.token_voxel_centers is None:
     raise ValueError(
       "token focus: this policy's tokens weigh image pixels (the image-representation ablation, Table IV "
       "b), not voxels; there is no volume to measure"
     )
-  centers = jnp.asarray(policy.voxel_centers, jnp.float32)  # (X, Y, Z, 3)
+  centers = jnp.asarray(policy.token_voxel_centers, jnp.float32)  # (X, Y, Z, 3)
   steps = tuple(int(t) for t in steps)
   if not steps or min(steps) < 0 or max(steps) >= env.episode_length:
     raise ValueError(f"token focus steps: expected control steps in [0, {env.episode_length}), got {steps}")

@@ -18,183 +18,17 @@ printed for a cluster (`--mode=print`). The table lists every run's last logged 
 from __future__ import annotations
 
 import argparse
-import ast
-import itertools
 import json
-import math
 import os
-import re
 import shlex
-import subprocess
 import sys
-import time
 from collections.abc import Sequence
-from typing import Any
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-DEFAULT_COLUMNS = ("train/loss", "train/diffusion_loss", "perf/samples_per_s")
-
-
-def parse_sweep(specs: Sequence[str]) -> list[tuple[str, list[Any]]]:
-  """['batch_size=[64,256]', ...] -> [('batch_size', [64, 256]), ...]; errors name the spec."""
-  axes = []
-  for spec in specs:
-    if "=" not in spec:
-      raise ValueError(f"--sweep {spec!r}: expected field=[v1, v2, ...]")
-    field, values = spec.split("=", 1)
-    field = field.strip().removeprefix("config.")
-    try:
-      parsed = ast.literal_eval(values.strip())
-    except (ValueError, SyntaxError) as err:
-      raise ValueError(f"--sweep {spec!r}: values must be a Python literal list ({err})") from None
-    if not isinstance(parsed, (list, tuple)) or not parsed:
-      raise ValueError(f"--sweep {spec!r}: values must be a non-empty list")
-    if not re.fullmatch(r"[A-Za-z_][\w.]*", field):
-      raise ValueError(f"--sweep {spec!r}: {field!r} is not a config field path")
-    axes.append((field, list(parsed)))
-  return axes
+from vdp_jax.eval import report
+from vdp_jax.experiments import sweep
 
 
-def parse_sets(specs: Sequence[str]) -> dict[str, Any]:
-  out = {}
-  for spec in specs:
-    if "=" not in spec:
-      raise ValueError(f"--set {spec!r}: expected field=value")
-    field, value = spec.split("=", 1)
-    try:
-      out[field.strip().removeprefix("config.")] = ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-      out[field.strip().removeprefix("config.")] = value  # a bare string
-  return out
-
-
-def grid(axes: list[tuple[str, list[Any]]]) -> list[dict[str, Any]]:
-  """Cartesian product of the axes, in order (the last axis varies fastest)."""
-  if not axes:
-    return [{}]
-  fields = [f for f, _ in axes]
-  return [dict(zip(fields, combo)) for combo in itertools.product(*[v for _, v in axes])]
-
-
-def scaled_lr(base_lr: float, base_batch: int, batch: int, rule: str) -> float:
-  if rule == "none":
-    return base_lr
-  ratio = batch / base_batch
-  return base_lr * (ratio if rule == "linear" else math.sqrt(ratio))
-
-
-def run_name(point: dict[str, Any]) -> str:
-  """A filesystem-safe name of one grid point: 'batch_size=64,optim.lr=0.0003'."""
-  if not point:
-    return "base"
-  text = ",".join(f"{k}={v}" for k, v in point.items())
-  return re.sub(r"[^\w.=,+-]", "_", text)
-
-
-def format_value(value: Any) -> str:
-  """A --config.field=VALUE text: tuples/lists as Python literals, strings bare (config_flags
-  keeps quotes of a str field, so repr would give the value "'ddim'")."""
-  return repr(value) if isinstance(value, (tuple, list)) else str(value)
-
-
-def build_runs(
-  config: str,
-  workdir: str,
-  axes,
-  sets: dict[str, Any],
-  scale: str,
-  base_lr: float | None,
-  base_batch: int | None,
-  extra: Sequence[str] = (),
-) -> list[dict[str, Any]]:
-  """[{name, workdir, overrides (field -> value), argv}] of every grid point."""
-  runs = []
-  for point in grid(axes):
-    overrides = {**sets, **point}
-    if scale != "none" and "batch_size" in point and "optim.lr" not in point:
-      if base_lr is None or base_batch is None:
-        raise ValueError(
-          "--scale_lr needs the config's optim.lr and batch_size (or --base_lr / --base_batch)"
-        )
-      overrides["optim.lr"] = scaled_lr(base_lr, base_batch, int(point["batch_size"]), scale)
-    name = run_name(point)
-    run_dir = os.path.join(workdir, name)
-    argv = [sys.executable, "-m", "vdp_jax.train", f"--config={config}", f"--workdir={run_dir}"]
-    argv += [f"--config.{k}={format_value(v)}" for k, v in overrides.items()] + list(extra)
-    runs.append({"name": name, "workdir": run_dir, "overrides": overrides, "argv": argv})
-  return runs
-
-
-def last_metrics(run_dir: str) -> dict[str, float]:
-  """The last value of every metric in <run_dir>/metrics.jsonl (empty if none)."""
-  path = os.path.join(run_dir, "metrics.jsonl")
-  out: dict[str, float] = {}
-  if not os.path.exists(path):
-    return out
-  with open(path, encoding="utf-8") as f:
-    for line in f:
-      line = line.strip()
-      if line:
-        try:
-          out.update(json.loads(line))
-        except json.JSONDecodeError:
-          continue  # a line cut by a killed run
-  return out
-
-
-def summary_rows(workdir: str, runs: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
-  """One row per run directory under `workdir` (or per given run): name, status, metrics."""
-  if runs is None:
-    runs = [
-      {"name": d, "workdir": os.path.join(workdir, d)}
-      for d in sorted(os.listdir(workdir))
-      if os.path.isdir(os.path.join(workdir, d))
-    ]
-  rows = []
-  for run in runs:
-    metrics = last_metrics(run["workdir"])
-    rows.append(
-      {
-        "name": run["name"],
-        "status": run.get("status", "done" if metrics else "no metrics"),
-        "seconds": run.get("seconds"),
-        **metrics,
-      }
-    )
-  return rows
-
-
-def format_table(rows: list[dict[str, Any]], columns: Sequence[str] | None = None) -> str:
-  """Markdown table: run, status, step, then the chosen metric columns (default: loss, diffusion
-  loss, samples/s and every eval/*success_rate present)."""
-  if columns is None:
-    evals = sorted({k for r in rows for k in r if k.startswith("eval/") and k.endswith("success_rate")})
-    columns = [c for c in DEFAULT_COLUMNS if any(c in r for r in rows)] + evals
-  header = ["run", "status", "step", *columns]
-  lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-  for r in rows:
-    cells = [r["name"], r["status"], str(r.get("step", "-"))]
-    for c in columns:
-      v = r.get(c)
-      cells.append("-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v))
-    lines.append("| " + " | ".join(cells) + " |")
-  return "\n".join(lines)
-
-
-def _config_defaults(config: str) -> tuple[float | None, int | None]:
-  """(optim.lr, batch_size) of a `file.py:variant` config, loaded the way config_flags does."""
-  import importlib.util  # pylint: disable=import-outside-toplevel
-
-  path, _, arg = config.partition(":")
-  sys.path.insert(0, ROOT)
-  spec = importlib.util.spec_from_file_location("_sweep_config", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  c = module.get_config(arg or None)
-  return float(c.optim.lr), int(c.batch_size)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--config", help="config file and variant, as for vdp_jax.train")
   parser.add_argument("--workdir", required=True, help="parent of the runs' workdirs")
@@ -209,24 +43,29 @@ def main(argv: Sequence[str] | None = None) -> int:
   )
   parser.add_argument("--summary_only", action="store_true", help="only print the table of existing runs")
   parser.add_argument("--columns", default=None, help="comma-separated metric columns of the table")
+  return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  parser = build_parser()
   args, extra = parser.parse_known_args(argv)
   columns = args.columns.split(",") if args.columns else None
 
   if args.summary_only:
-    print(format_table(summary_rows(args.workdir), columns))
+    print(report.sweep_table(sweep.summary_rows(args.workdir), columns))
     return 0
   if not args.config:
     parser.error("--config is required unless --summary_only")
   try:
-    axes, sets = parse_sweep(args.sweep), parse_sets(args.set)
+    axes, sets = sweep.parse_sweep(args.sweep), sweep.parse_sets(args.set)
   except ValueError as err:
     parser.error(str(err))
   base_lr, base_batch = args.base_lr, args.base_batch
   if args.scale_lr != "none" and (base_lr is None or base_batch is None):
-    lr, batch = _config_defaults(args.config)
+    lr, batch = sweep.config_defaults(args.config)
     base_lr = lr if base_lr is None else base_lr
     base_batch = batch if base_batch is None else base_batch
-  runs = build_runs(args.config, args.workdir, axes, sets, args.scale_lr, base_lr, base_batch, extra)
+  runs = sweep.build_runs(args.config, args.workdir, axes, sets, args.scale_lr, base_lr, base_batch, extra)
 
   if args.mode == "print":
     prefix = shlex.split(args.launcher)
@@ -236,18 +75,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
   os.makedirs(args.workdir, exist_ok=True)
-  failed = 0
-  for index, run in enumerate(runs):
-    print(f"[{index + 1}/{len(runs)}] {run['name']}: {shlex.join(run['argv'][1:])}", flush=True)
-    t0 = time.time()
-    os.makedirs(run["workdir"], exist_ok=True)
-    with open(os.path.join(run["workdir"], "train.log"), "a", encoding="utf-8") as log:
-      proc = subprocess.run(run["argv"], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, check=False)
-    run["seconds"] = round(time.time() - t0, 1)
-    run["status"] = "done" if proc.returncode == 0 else f"failed (rc {proc.returncode}; see train.log)"
-    failed += proc.returncode != 0
-  rows = summary_rows(args.workdir, runs)
-  table = format_table(rows, columns)
+  failed = sweep.run_local(runs)
+  rows = sweep.summary_rows(args.workdir, runs)
+  table = report.sweep_table(rows, columns)
   print(table)
   with open(os.path.join(args.workdir, "summary.md"), "w", encoding="utf-8") as f:
     f.write(table + "\n")

@@ -1,9 +1,9 @@
-"""launch/compare.py: method syntax, exact commands, aggregation, Table II text, plot, summary,
-restartable local runs with failures (a fake runner stands in for collect / train / evaluate)."""
+"""launch/compare.py and vdp_jax.experiments.compare: method syntax, exact commands, aggregation
+(vdp_jax.eval.stats), Table II text and plots (vdp_jax.eval.report), summary, restartable local
+runs with failures (a fake runner stands in for collect / train / evaluate)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import signal
@@ -11,14 +11,16 @@ import sys
 import threading
 import time
 
+import launch_scripts
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-_spec = importlib.util.spec_from_file_location("compare", os.path.join(ROOT, "launch", "compare.py"))
-compare = importlib.util.module_from_spec(_spec)
-sys.modules["compare"] = compare  # dataclasses look their module up while the file executes
-_spec.loader.exec_module(compare)
-Method = compare.Method
+from vdp_jax.eval import report, stats
+from vdp_jax.experiments import compare
+from vdp_jax.experiments import runner as runners
+from vdp_jax.experiments.compare import Method
+
+ROOT = runners.REPO_ROOT
+compare_cli = launch_scripts.load("compare")
 
 
 # ----------------------------------------------------------------------------- parsing
@@ -206,7 +208,7 @@ def test_image_size_comes_from_the_config_and_datasets_are_shared():
 
 
 def test_print_mode_writes_the_script(capsys):
-  code = compare.main(
+  code = compare_cli.main(
     [
       "--workdir=runs/c",
       "--methods=volumedp,bc",
@@ -240,7 +242,7 @@ def test_count_mode_counts_the_runs_with_a_comma_inside_a_method_override(capsys
     "--seeds=0,1",
     "--mode=count",
   ]
-  assert compare.main(argv) == 0
+  assert compare_cli.main(argv) == 0
   assert capsys.readouterr().out.strip() == str(2 * 3 * 2)
   assert not (tmp_path / "w").exists()
 
@@ -276,7 +278,7 @@ TASKS = ["poke_cube", "hook_cube"]
 
 
 def test_aggregate_mean_std_and_average_by_hand():
-  summary = compare.aggregate(RECORDS, [m.name for m in METHODS], TASKS)
+  summary = stats.aggregate(RECORDS, [m.name for m in METHODS], TASKS)
   vdp, bc = summary["cells"]["volumedp"], summary["cells"]["bc"]
   # poke: (0.5 + 0.75 + 1.0) / 3 = 0.75; sample var = (0.0625 + 0 + 0.0625) / 2 -> std 0.25.
   assert vdp["poke_cube"]["mean"] == pytest.approx(0.75) and vdp["poke_cube"]["std"] == pytest.approx(0.25)
@@ -294,12 +296,12 @@ def test_aggregate_mean_std_and_average_by_hand():
   assert summary["average"]["no_aux"] == pytest.approx(0.45)
   assert summary["average"]["bc"] is None
   # Bold: the best displayed value, ties included, unless every row shows the same.
-  assert compare._best([0.3, 0.30001, 0.1, None]) == 30.0 and compare._best([0.3, 0.3, None]) is None
+  assert report.best_shown([0.3, 0.30001, 0.1, None]) == 30.0 and report.best_shown([0.3, 0.3, None]) is None
 
 
 def test_markdown_table_text():
-  summary = compare.aggregate(RECORDS, [m.name for m in METHODS], TASKS)
-  text = compare.format_markdown(summary, METHODS, TASKS, [0, 1, 2], [20] * 10)
+  summary = stats.aggregate(RECORDS, [m.name for m in METHODS], TASKS)
+  text = report.compare_markdown(summary, METHODS, TASKS, [0, 1, 2], [20] * 10)
   assert text == (
     "Success rate (%) on the MJX tasks: mean ± std over seeds 0, 1, 2 (sample std, none with one seed), "
     "20 evaluation episodes per run. Average: the mean of the task means. The best of each column is bold.\n"
@@ -333,7 +335,7 @@ def test_stage_tables_average_the_seeds_subgoal_rates_by_hand(tmp_path, capsys):
     _rec("bc", "insert_peg", 1, status="failed"),
     _rec("volumedp", "poke_cube", 0, rate=0.5),  # a report without stages: no stage table
   ]
-  summary = compare.aggregate(records, ["bc", "volumedp"], ["poke_cube", "insert_peg"])
+  summary = stats.aggregate(records, ["bc", "volumedp"], ["poke_cube", "insert_peg"])
   # (0.5 + 0.75) / 2 and (0.1 + 0.2) / 2; the failed seed adds nothing.
   assert summary["cells"]["volumedp"]["insert_peg"]["subgoals"] == pytest.approx(
     {"peg_lifted": 0.625, "peg_over_hole": 0.15}
@@ -341,7 +343,7 @@ def test_stage_tables_average_the_seeds_subgoal_rates_by_hand(tmp_path, capsys):
   assert summary["cells"]["bc"]["insert_peg"]["subgoals"] == {"peg_lifted": 0.0, "peg_over_hole": 0.0}
   assert summary["cells"]["volumedp"]["poke_cube"]["subgoals"] == {}
   methods = [Method("bc", {"model.method": "bc"}), Method("volumedp", {"model.method": "volumedp"})]
-  lines = compare.format_subgoals(summary, methods, ["poke_cube", "insert_peg"])
+  lines = report.format_subgoals(summary, methods, ["poke_cube", "insert_peg"])
   assert "\n".join(lines) == (
     "\nIntermediate stages: % of evaluation episodes that ever reached each, mean over the finished seeds "
     "whose reports have them (the success column: over all finished seeds).\n"
@@ -352,11 +354,11 @@ def test_stage_tables_average_the_seeds_subgoal_rates_by_hand(tmp_path, capsys):
     "| VolumeDP | 62.5 | 15.0 | 5.0 |"
   )
   # From evaluation reports on disk to compare.md: read_run carries subgoal_rates through.
-  report = tmp_path / "runs/volumedp/insert_peg/seed0/eval_final/insert_peg_volumedp.json"
+  report_file = tmp_path / "runs/volumedp/insert_peg/seed0/eval_final/insert_peg_volumedp.json"
   _write(
-    str(report), {"success_rate": 0.0, "episodes": 8, "errors": [], "subgoal_rates": {"peg_lifted": 0.25}}
+    str(report_file), {"success_rate": 0.0, "episodes": 8, "errors": [], "subgoal_rates": {"peg_lifted": 0.25}}
   )
-  assert compare.main([f"--workdir={tmp_path}", "--summary_only"]) == 0
+  assert compare_cli.main([f"--workdir={tmp_path}", "--summary_only"]) == 0
   assert "| VolumeDP | 25.0 | 0.0 |\n" in (tmp_path / "compare.md").read_text()
   assert (tmp_path / "compare_stages.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
   capsys.readouterr()
@@ -364,13 +366,13 @@ def test_stage_tables_average_the_seeds_subgoal_rates_by_hand(tmp_path, capsys):
 
 def test_sign_test_p_by_hand():
   # 5 against 15 of 20 discordant: 2 (C(20,0) + ... + C(20,5)) / 2^20 = 2 * 21700 / 1048576.
-  assert compare.sign_test_p(5, 15) == pytest.approx(43400 / 1048576, rel=1e-12)
-  assert compare.sign_test_p(15, 5) == compare.sign_test_p(5, 15)
-  assert compare.sign_test_p(0, 5) == pytest.approx(2 / 32)  # one of 32 outcomes each way
-  assert compare.sign_test_p(0, 0) == 1.0 and compare.sign_test_p(1, 0) == 1.0
-  assert compare.sign_test_p(3, 3) == 1.0  # the tail passes 1/2: capped
+  assert stats.sign_test_p(5, 15) == pytest.approx(43400 / 1048576, rel=1e-12)
+  assert stats.sign_test_p(15, 5) == stats.sign_test_p(5, 15)
+  assert stats.sign_test_p(0, 5) == pytest.approx(2 / 32)  # one of 32 outcomes each way
+  assert stats.sign_test_p(0, 0) == 1.0 and stats.sign_test_p(1, 0) == 1.0
+  assert stats.sign_test_p(3, 3) == 1.0  # the tail passes 1/2: capped
   with pytest.raises(ValueError, match="counts must be >= 0"):
-    compare.sign_test_p(-1, 2)
+    stats.sign_test_p(-1, 2)
 
 
 def _paired(method, seed, outcomes, eval_seed):
@@ -390,7 +392,7 @@ def test_paired_comparisons_count_episodes_by_hand(tmp_path, capsys):
     _paired("bc", 0, [F, F, F], 1000),  # other episode count: not paired
     _rec("bc", "poke_cube", 1, status="failed"),
   ]
-  pairs = compare.paired_comparisons(records, ["volumedp", "bc", "no_aux"], ["poke_cube", "hook_cube"])
+  pairs = stats.paired_comparisons(records, ["volumedp", "bc", "no_aux"], ["poke_cube", "hook_cube"])
   assert pairs == [
     {
       "reference": "volumedp",
@@ -410,17 +412,17 @@ def test_paired_comparisons_count_episodes_by_hand(tmp_path, capsys):
     Method("bc", {"model.method": "bc"}),
     METHODS[2],
   ]
-  assert compare.format_paired(pairs, methods)[-1] == "| no_aux | Poke Cube | 0, 1 | 2 | 5 | 1 | 0.453 |"
-  assert compare.paired_comparisons(records, ["volumedp"], ["poke_cube"]) == []
+  assert report.format_paired(pairs, methods)[-1] == "| no_aux | Poke Cube | 0, 1 | 2 | 5 | 1 | 0.453 |"
+  assert stats.paired_comparisons(records, ["volumedp"], ["poke_cube"]) == []
   # From reports on disk (per-episode "success" and the reset "seed") to compare.md and .json.
   for method, outcomes in (("volumedp", [1, 1, 0, 1]), ("no_aux", [0, 0, 0, 1])):
-    report = tmp_path / f"runs/{method}/poke_cube/seed3/eval_final/poke_cube_{method}.json"
+    report_file = tmp_path / f"runs/{method}/poke_cube/seed3/eval_final/poke_cube_{method}.json"
     _write(
-      str(report),
+      str(report_file),
       {"success_rate": sum(outcomes) / 4, "episodes": 4, "errors": [], "success": outcomes, "seed": 1003},
     )
   assert (
-    compare.main(
+    compare_cli.main(
       [f"--workdir={tmp_path}", "--summary_only", "--methods=volumedp,no_aux=model.tokens.aux_weight=0.0"]
     )
     == 0
@@ -445,7 +447,7 @@ def test_paired_stages_count_episodes_by_hand(tmp_path, capsys):
     },
     {**_paired("no_aux", 1, [F, F], 1001), "episode_subgoals": {"cube_pushed_2cm": [T, F]}},
   ]
-  (pair,) = compare.paired_comparisons(records, ["volumedp", "no_aux"], ["poke_cube"])
+  (pair,) = stats.paired_comparisons(records, ["volumedp", "no_aux"], ["poke_cube"])
   assert (pair["only_reference"], pair["only_method"], pair["both"], pair["neither"]) == (1, 0, 0, 5)
   # pushed: seed 0 -> only ref ep 1, only method eps 2, 3, both ep 0; seed 1 -> only method ep 0, neither ep 1.
   assert pair["stages"] == {
@@ -461,11 +463,11 @@ def test_paired_stages_count_episodes_by_hand(tmp_path, capsys):
     Method("volumedp", {"model.method": "volumedp"}),
     Method("no_aux", {"model.tokens.aux_weight": 0.0}),
   ]
-  lines = compare.format_paired([pair], methods)
+  lines = report.format_paired([pair], methods)
   assert lines[-1] == "| no_aux | Poke Cube | cube_pushed_2cm | 1 | 3 | 1 | 0.625 |"
   # The funnel: volumedp pools both seeds (6 episodes): pushed 2 of 6, halfway 1 of those 2, success 1
   # of that 1. no_aux's seed 1 lacks cube_halfway, so only seed 0: pushed 3/4, halfway 1/3, success 0/1.
-  funnel = compare.stage_funnel(records, ["volumedp", "no_aux"], ["poke_cube", "hook_cube"])
+  funnel = stats.stage_funnel(records, ["volumedp", "no_aux"], ["poke_cube", "hook_cube"])
   assert list(funnel) == ["poke_cube"]
   assert funnel["poke_cube"]["volumedp"] == {
     "seeds": [0, 1],
@@ -477,15 +479,15 @@ def test_paired_stages_count_episodes_by_hand(tmp_path, capsys):
   }
   no_aux = funnel["poke_cube"]["no_aux"]
   assert no_aux["seeds"] == [0] and no_aux["went_on"] == [3, 1, 0] and no_aux["of"] == [4, 3, 1]
-  assert compare.format_funnel(funnel, methods)[-2:] == [
+  assert report.format_funnel(funnel, methods)[-2:] == [
     "| VolumeDP | 0, 1 | 2/6 (33%) | 1/2 (50%) | 1/1 (100%) |",
     "| no_aux | 0 | 3/4 (75%) | 1/3 (33%) | 0/1 (0%) |",
   ]
   # From reports on disk (evaluate's "subgoals_reached") through --summary_only to compare.md.
   for method, outcomes, pushed in (("volumedp", [0, 0, 0], [1, 0, 0]), ("no_aux", [0, 1, 0], [1, 1, 1])):
-    report = tmp_path / f"runs/{method}/poke_cube/seed3/eval_final/poke_cube_{method}.json"
+    report_file = tmp_path / f"runs/{method}/poke_cube/seed3/eval_final/poke_cube_{method}.json"
     _write(
-      str(report),
+      str(report_file),
       {
         "success_rate": sum(outcomes) / 3,
         "episodes": 3,
@@ -496,7 +498,7 @@ def test_paired_stages_count_episodes_by_hand(tmp_path, capsys):
       },
     )
   argv = [f"--workdir={tmp_path}", "--summary_only", "--methods=volumedp,no_aux=model.tokens.aux_weight=0.0"]
-  assert compare.main(argv) == 0
+  assert compare_cli.main(argv) == 0
   text = (tmp_path / "compare.md").read_text()
   assert "| no_aux | Poke Cube | cube_pushed_2cm | 0 | 2 | 1 | 0.5 |\n" in text
   assert "| no_aux | 3 | 3/3 (100%) | 1/3 (33%) |\n" in text  # pushed in all 3, success in 1 of them
@@ -520,8 +522,8 @@ def test_stage_plot_draws_the_stage_table_numbers():
   ]
   methods = [Method("bc", {"model.method": "bc"}), Method("volumedp", {"model.method": "volumedp"})]
   tasks = ["poke_cube", "hook_cube", "insert_peg"]
-  summary = compare.aggregate(records, [m.name for m in methods], tasks)
-  fig = compare.stage_figure(summary, methods, tasks)
+  summary = stats.aggregate(records, [m.name for m in methods], tasks)
+  fig = report.stage_figure(summary, methods, tasks)
   poke, peg = fig.axes
   assert len(fig.axes) == 2  # Poke Cube and Insert Peg; Hook Cube reports no stages
   heights = {ax: sorted(round(p.get_height(), 6) for p in ax.patches) for ax in (poke, peg)}
@@ -530,16 +532,16 @@ def test_stage_plot_draws_the_stage_table_numbers():
   assert [t.get_text() for t in peg.get_xticklabels()] == ["peg\nlifted", "peg\nover\nhole", "success"]
   plt.close(fig)
   assert (
-    compare.stage_figure(compare.aggregate(RECORDS, [m.name for m in METHODS], TASKS), METHODS, TASKS) is None
+    report.stage_figure(stats.aggregate(RECORDS, [m.name for m in METHODS], TASKS), METHODS, TASKS) is None
   )
 
 
 def test_plot_is_written(tmp_path):
   records = [*RECORDS, *(_rec("dit_block_policy", t, 0, status="failed") for t in TASKS)]
   methods = [*METHODS, Method("dit_block_policy", {"model.method": "dit_block_policy"})]
-  summary = compare.aggregate(records, [m.name for m in methods], TASKS)
+  summary = stats.aggregate(records, [m.name for m in methods], TASKS)
   path = tmp_path / "plots" / "compare.png"
-  compare.write_plot(summary, methods, TASKS, str(path))
+  report.save_figure(report.compare_figure(summary, methods, TASKS), str(path))
   data = path.read_bytes()
   assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
 
@@ -547,8 +549,8 @@ def test_plot_is_written(tmp_path):
 def test_plot_shows_every_finished_seed_as_a_dot():
   import matplotlib.pyplot as plt
 
-  summary = compare.aggregate(RECORDS, [m.name for m in METHODS], TASKS)
-  fig = compare.plot_figure(summary, METHODS, TASKS)
+  summary = stats.aggregate(RECORDS, [m.name for m in METHODS], TASKS)
+  fig = report.compare_figure(summary, METHODS, TASKS)
   ax = fig.axes[0]
   dots = sorted(
     (round(float(y), 6) for c in ax.collections if c.get_label() == "_seed" for _, y in c.get_offsets())
@@ -572,11 +574,11 @@ def _write(path, data):
 def test_summary_only_reads_a_run_tree(tmp_path, capsys):
   runs = tmp_path / "runs"
   for seed, rate in ((0, 0.5), (1, 0.25)):
-    report = runs / f"volumedp/poke_cube/seed{seed}/eval_final/poke_cube_volumedp.json"
-    _write(str(report), {"success_rate": rate, "episodes": 8, "errors": []})
+    report_file = runs / f"volumedp/poke_cube/seed{seed}/eval_final/poke_cube_volumedp.json"
+    _write(str(report_file), {"success_rate": rate, "episodes": 8, "errors": []})
   _write(str(runs / "bc/poke_cube/seed0/compare_result.json"), {"status": "failed", "reason": "train: rc 1"})
   os.makedirs(runs / "bc/poke_cube/seed1")  # started, never finished
-  assert compare.main([f"--workdir={tmp_path}", "--summary_only"]) == 0
+  assert compare_cli.main([f"--workdir={tmp_path}", "--summary_only"]) == 0
   table = (tmp_path / "compare.md").read_text()
   assert table == capsys.readouterr().out.rstrip("\n") + "\n"
   assert "| BC | – (1/2 failed, 1/2 pending) | – |\n" in table
@@ -592,7 +594,7 @@ def test_summary_only_reads_a_run_tree(tmp_path, capsys):
   assert saved["runs"][0]["reason"] == "train: rc 1"
   assert (tmp_path / "compare.png").stat().st_size > 0
   # Again, now with compare.json there (its order and definitions): the same table.
-  assert compare.main([f"--workdir={tmp_path}", "--summary_only"]) == 0
+  assert compare_cli.main([f"--workdir={tmp_path}", "--summary_only"]) == 0
   assert (tmp_path / "compare.md").read_text() == table
 
 
@@ -619,7 +621,7 @@ class FakeRunner:
       if run in self.fail_train:
         return 1
       if run in self.sigterm_in:
-        compare._forward_signal(signal.SIGTERM, None)  # what the handler does when SIGTERM arrives
+        runners.forward_signal(signal.SIGTERM, None)  # what the handler does when SIGTERM arrives
         return 0
       if run not in self.no_checkpoint:
         os.makedirs(os.path.join(flag["--workdir"], "checkpoints", flag["--config.total_steps"]))
@@ -696,10 +698,10 @@ def test_local_runs_record_failures_and_resume(tmp_path):
 def test_sigterm_stops_the_loop_without_a_failure_and_the_next_call_resumes(tmp_path):
   plan = compare.build_plan(compare.parse_methods("bc"), ["poke_cube"], [0, 1], str(tmp_path), steps=3)
   try:
-    with pytest.raises(compare.Interrupted, match="signal 15"):
+    with pytest.raises(runners.Interrupted, match="signal 15"):
       compare.run_local(plan, FakeRunner(sigterm_in={"bc/poke_cube/seed0"}), log=lambda _: None)
   finally:
-    compare._ACTIVE["signal"] = None
+    runners.clear_stop()
   assert not (tmp_path / "runs/bc/poke_cube/seed0/compare_result.json").exists()  # not "failed"
   runner = FakeRunner()
   records = compare.run_local(plan, runner, log=lambda _: None)
@@ -708,20 +710,20 @@ def test_sigterm_stops_the_loop_without_a_failure_and_the_next_call_resumes(tmp_
 
 
 def test_sigterm_is_forwarded_to_the_running_child(tmp_path):
-  runner = compare.subprocess_runner()
+  runner = runners.subprocess_runner()
   child = "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(7)); time.sleep(60)"
-  previous = signal.signal(signal.SIGTERM, compare._forward_signal)
+  previous = signal.signal(signal.SIGTERM, runners.forward_signal)
   timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGTERM))
   try:
     t0 = time.time()
     timer.start()
     rc = runner([sys.executable, "-c", child], str(tmp_path / "child.log"))
     elapsed = time.time() - t0
-    assert compare._ACTIVE["signal"] == signal.SIGTERM
+    assert runners.stop_signal() == signal.SIGTERM
   finally:
     timer.cancel()
     signal.signal(signal.SIGTERM, previous)
-    compare._ACTIVE["signal"] = None
+    runners.clear_stop()
   # The child got the signal (exit 7 from its handler, or -15 if it came before the handler was set).
   assert rc in (7, -signal.SIGTERM) and elapsed < 30
   assert (tmp_path / "child.log").read_text().startswith("$ ")
@@ -757,7 +759,7 @@ def test_shards_split_the_runs_and_each_writes_the_whole_table(tmp_path):
 def test_summary_name_keeps_each_calls_table_in_a_shared_workdir(tmp_path, capsys):
   common = [f"--workdir={tmp_path}", "--methods=volumedp,bc", "--tasks=poke_cube", "--steps=3"]
   for seed in (0, 1):
-    code = compare.main(
+    code = compare_cli.main(
       [*common, f"--seeds={seed}", f"--summary_name=compare_seed{seed}"], runner=FakeRunner()
     )
     assert code == 0
@@ -771,12 +773,12 @@ def test_summary_name_keeps_each_calls_table_in_a_shared_workdir(tmp_path, capsy
   assert not (tmp_path / "compare.md").exists()  # the default name is left alone
   capsys.readouterr()
   # Both seeds in one table (no both.json or compare.json: the methods come from the run directories).
-  assert compare.main([f"--workdir={tmp_path}", "--summary_only", "--summary_name=both"]) == 0
+  assert compare_cli.main([f"--workdir={tmp_path}", "--summary_only", "--summary_name=both"]) == 0
   both = (tmp_path / "both.md").read_text()
   assert "| VolumeDP | **62.5** ± 17.7 | **62.5** |" in both and "| BC | 37.5 ± 17.7 | 37.5 |" in both
   assert (tmp_path / "compare_seed0.md").read_text() == seed0
   # The printed script's last line rebuilds the same named table.
-  assert compare.main([*common, "--seeds=0", "--mode=print", "--summary_name=compare_seed0"]) == 0
+  assert compare_cli.main([*common, "--seeds=0", "--mode=print", "--summary_name=compare_seed0"]) == 0
   last = capsys.readouterr().out.strip().splitlines()[-1]
   assert last == f"python launch/compare.py --workdir={tmp_path} --summary_only --summary_name=compare_seed0"
 
@@ -784,5 +786,5 @@ def test_summary_name_keeps_each_calls_table_in_a_shared_workdir(tmp_path, capsy
 @pytest.mark.parametrize("name", ["", "runs/x", "table.md", "../up", "-x"])
 def test_bad_summary_names_are_refused(tmp_path, capsys, name):
   with pytest.raises(SystemExit):
-    compare.main([f"--workdir={tmp_path}", "--summary_only", f"--summary_name={name}"])
+    compare_cli.main([f"--workdir={tmp_path}", "--summary_only", f"--summary_name={name}"])
   assert "--summary_name" in capsys.readouterr().err

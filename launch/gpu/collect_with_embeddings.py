@@ -10,15 +10,11 @@ as a normal collect's. An instruction missing from the table is an error that na
 
 import argparse
 import json
-import os
-import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-
-from vdp_jax import collect  # noqa: E402
-from vdp_jax.data import rlds  # noqa: E402
+from vdp_jax import collect
+from vdp_jax.data import rlds
 
 
 def table_embed_fn(path):

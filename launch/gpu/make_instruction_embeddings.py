@@ -6,15 +6,11 @@ launch/gpu/collect_with_embeddings.py on hosts without the encoder's weights.
 
 import argparse
 import json
-import os
-import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-
-from vdp_jax import envs  # noqa: E402
-from vdp_jax.data import rlds  # noqa: E402
+from vdp_jax import envs
+from vdp_jax.data import rlds
 
 if __name__ == "__main__":
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

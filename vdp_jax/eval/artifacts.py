@@ -1,4 +1,4 @@
-"""Evaluation artifacts: JSON report, GIF of rollouts (imageio), summary plot (matplotlib Agg)."""
+"""Evaluation artifacts: JSON files, GIF of rollouts (imageio), summary plot (matplotlib Agg)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,25 @@ import numpy as np
 def write_report(report: dict[str, Any], path: str | os.PathLike) -> None:
   with open(path, "w") as f:
     json.dump(report, f, indent=2)
+
+
+def read_json(path: str | os.PathLike) -> Any:
+  """The JSON value in `path`, or None when the file is missing or unreadable."""
+  try:
+    with open(path, encoding="utf-8") as f:
+      return json.load(f)
+  except (OSError, json.JSONDecodeError):
+    return None
+
+
+def write_json(path: str | os.PathLike, data: Any) -> None:
+  """Written to a temporary file and renamed, so a crash leaves the old or the new file; the
+  folder is made when missing, and values JSON does not know are written as their str()."""
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  tmp = f"{path}.tmp"
+  with open(tmp, "w", encoding="utf-8") as f:
+    json.dump(data, f, indent=1, default=str)
+  os.replace(tmp, path)
 
 
 def write_video(frames: np.ndarray, path: str | os.PathLike, fps: int = 20) -> None:

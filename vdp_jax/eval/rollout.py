@@ -29,6 +29,7 @@ import numpy as np
 
 from vdp_jax import envs
 from vdp_jax.envs import perturb
+from vdp_jax.eval.stats import wilson_interval
 
 
 @dataclasses.dataclass(frozen=True)
@@ -283,17 +284,6 @@ def make_evaluator(
     }
 
   return jax.jit(run, compiler_options=compiler_options)
-
-
-def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
-  """Wilson score interval of a binomial proportion (95% for z = 1.96)."""
-  if trials == 0:
-    return (0.0, 1.0)
-  p = successes / trials
-  denom = 1.0 + z * z / trials
-  centre = (p + z * z / (2 * trials)) / denom
-  half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-  return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def summarize(

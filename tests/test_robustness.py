@@ -1,25 +1,25 @@
-"""launch/robustness.py: the plan of evaluations per run and level, reuse of the nominal report,
-resuming, refusing reports made otherwise, and the tables counted by hand. The evaluations are
-played by a stand-in runner that writes the reports vdp_jax.evaluate would (the real evaluate
---perturb path is tested in test_eval on a real checkpoint)."""
+"""launch/robustness.py and vdp_jax.experiments.robustness: the plan of evaluations per run and
+level, reuse of the nominal report, resuming, refusing reports made otherwise, and the tables
+(vdp_jax.eval.stats, vdp_jax.eval.report) counted by hand. The evaluations are played by a
+stand-in runner that writes the reports vdp_jax.evaluate would (the real evaluate --perturb path
+is tested in test_eval on a real checkpoint)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
-import sys
 
 import imageio.v3 as iio
+import launch_scripts
 import numpy as np
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-_spec = importlib.util.spec_from_file_location("robustness", os.path.join(ROOT, "launch", "robustness.py"))
-robustness = importlib.util.module_from_spec(_spec)
-sys.modules["robustness"] = robustness  # dataclasses look their module up while it executes
-_spec.loader.exec_module(robustness)
-compare = robustness.compare
+from vdp_jax.envs.perturb import Perturbation
+from vdp_jax.eval import report, stats
+from vdp_jax.eval.artifacts import write_json
+from vdp_jax.experiments import compare, robustness
+
+robustness_cli = launch_scripts.load("robustness")
 
 TASK = "poke_cube"
 METHODS = ("dp", "vdp")
@@ -79,7 +79,7 @@ def _make_runs(workdir, seeds=(0, 1), with_eval_final=((0, "dp"), (0, "vdp"))):
         f"--name={method}",
         f"--out={directory}/eval_final",
       ]
-      compare._write_json(
+      write_json(
         os.path.join(directory, "compare_point.json"),
         {
           "method": method,
@@ -91,9 +91,9 @@ def _make_runs(workdir, seeds=(0, 1), with_eval_final=((0, "dp"), (0, "vdp"))):
         },
       )
       if (seed, method) in with_eval_final:
-        report = _report(method, seed, "nominal", {})
-        del report["perturbation"]
-        compare._write_json(compare.report_path(directory, TASK, method), report)
+        report_json = _report(method, seed, "nominal", {})
+        del report_json["perturbation"]
+        write_json(compare.report_path(directory, TASK, method), report_json)
 
 
 class StandIn:
@@ -110,9 +110,9 @@ class StandIn:
     if (name, seed, level) in self.fail:
       return 1
     spec = _flag(argv, "perturb") or ""
-    perturbation = robustness.Perturbation.parse(spec).changed()
+    perturbation = Perturbation.parse(spec).changed()
     assert int(_flag(argv, "episodes")) == EPISODES
-    compare._write_json(os.path.join(out, f"{TASK}_{name}.json"), _report(name, seed, level, perturbation))
+    write_json(os.path.join(out, f"{TASK}_{name}.json"), _report(name, seed, level, perturbation))
     frames = np.full((2, 8, 16, 3), 40 * len(spec) % 255, np.uint8)  # a level's own grey
     iio.imwrite(os.path.join(out, f"{TASK}_{name}.gif"), frames)
     return 0
@@ -120,7 +120,7 @@ class StandIn:
 
 def _main(workdir, runner=None, *extra):
   args = [f"--workdir={workdir}", "--methods=dp,vdp", f"--tasks={TASK}", "--seeds=0,1", *LEVELS, *extra]
-  return robustness.main(args, runner=runner)
+  return robustness_cli.main(args, runner=runner)
 
 
 def test_runs_every_level_reuses_nominal_and_counts_by_hand(tmp_path, capsys):
@@ -179,7 +179,7 @@ def test_runs_every_level_reuses_nominal_and_counts_by_hand(tmp_path, capsys):
   # The levels figure: nominal dp seed 0 has no GIF (its report is eval_final's, written without
   # one), so the rows come from dp seed 1, the first run with every level.
   assert (tmp_path / "robustness_levels.png").stat().st_size > 0
-  fig = robustness.levels_figure(
+  fig = report.levels_figure(
     saved["records"], [TASK], robustness.parse_levels([lv.split("=", 1)[1] for lv in LEVELS])
   )
   assert [ax.get_title(loc="left") for ax in fig.axes] == [
@@ -198,7 +198,7 @@ def test_runs_every_level_reuses_nominal_and_counts_by_hand(tmp_path, capsys):
 def test_failed_evaluation_is_reported_then_retried(tmp_path, capsys):
   _make_runs(tmp_path, seeds=(0,))
   args = [f"--workdir={tmp_path}", "--methods=dp,vdp", f"--tasks={TASK}", "--seeds=0", *LEVELS]
-  assert robustness.main(args, runner=StandIn(fail={("vdp", 0, "camera")})) == 1
+  assert robustness_cli.main(args, runner=StandIn(fail={("vdp", 0, "camera")})) == 1
   err = capsys.readouterr().err
   assert "FAILED vdp / poke_cube / seed 0 / camera: vdp_jax.evaluate exited with status 1" in err
   failed_marker = os.path.join(
@@ -206,33 +206,33 @@ def test_failed_evaluation_is_reported_then_retried(tmp_path, capsys):
   )
   assert os.path.exists(failed_marker)
   retry = StandIn()
-  assert robustness.main(args, runner=retry) == 0
+  assert robustness_cli.main(args, runner=retry) == 0
   assert len(retry.calls) == 1 and not os.path.exists(failed_marker)
 
 
 def test_reports_made_otherwise_are_refused_before_anything_runs(tmp_path, capsys):
   _make_runs(tmp_path, seeds=(0,))
   directory = compare.run_dir(str(tmp_path), "dp", TASK, 0)
-  compare._write_json(
+  write_json(
     os.path.join(directory, "robustness", "camera", f"{TASK}_dp.json"),
     _report("dp", 0, "camera", {"camera_rot": 0.2}),
   )
   runner = StandIn()
   args = [f"--workdir={tmp_path}", "--methods=dp,vdp", f"--tasks={TASK}", "--seeds=0", *LEVELS]
   with pytest.raises(SystemExit):
-    robustness.main(args, runner=runner)
+    robustness_cli.main(args, runner=runner)
   err = capsys.readouterr().err
   assert "made with perturbation {'camera_rot': 0.2}" in err and "level 'camera' asks for" in err
   assert runner.calls == []
   # eval_final with another episode count is not reused: the nominal level is evaluated anew.
   os.remove(os.path.join(directory, "robustness", "camera", f"{TASK}_dp.json"))
-  assert robustness.main([*args, "--episodes=4"], runner=runner) == 0
+  assert robustness_cli.main([*args, "--episodes=4"], runner=runner) == 0
   short = compare.report_path(directory, TASK, "dp")
-  report = json.loads(open(short, encoding="utf-8").read())
-  report["success"] = report["success"][:2]
-  compare._write_json(short, report)
+  report_json = json.loads(open(short, encoding="utf-8").read())
+  report_json["success"] = report_json["success"][:2]
+  write_json(short, report_json)
   rerun = StandIn()
-  assert robustness.main(args, runner=rerun) == 0
+  assert robustness_cli.main(args, runner=rerun) == 0
   assert [os.path.basename(_flag(a, "out")) for a in rerun.calls] == ["nominal"]
 
 
@@ -245,12 +245,12 @@ def test_bad_arguments_name_what_is_wrong(tmp_path, capsys):
     ("nominal=image_noise=0.1", "'nominal' is the unperturbed level"),
   ):
     with pytest.raises(SystemExit):
-      robustness.main(
+      robustness_cli.main(
         [f"--workdir={tmp_path}", "--methods=dp", f"--tasks={TASK}", "--seeds=0", f"--level={level}"]
       )
     assert message in capsys.readouterr().err, level
   with pytest.raises(SystemExit):
-    robustness.main(
+    robustness_cli.main(
       [
         f"--workdir={tmp_path}",
         "--methods=dp",
@@ -262,7 +262,7 @@ def test_bad_arguments_name_what_is_wrong(tmp_path, capsys):
     )
   assert "names ['a'] given more than once" in capsys.readouterr().err
   with pytest.raises(SystemExit):
-    robustness.main([f"--workdir={tmp_path}", "--methods=dp", f"--tasks={TASK}", "--seeds=0"])
+    robustness_cli.main([f"--workdir={tmp_path}", "--methods=dp", f"--tasks={TASK}", "--seeds=0"])
   assert (
     "no compare_point.json; train and evaluate it with launch/compare.py first" in capsys.readouterr().err
   )
@@ -273,7 +273,7 @@ def test_untrained_run_is_skipped_not_evaluated(tmp_path, capsys):
   os.rmdir(os.path.join(compare.run_dir(str(tmp_path), "vdp", TASK, 0), "checkpoints", "10"))
   runner = StandIn()
   args = [f"--workdir={tmp_path}", "--methods=dp,vdp", f"--tasks={TASK}", "--seeds=0", *LEVELS]
-  assert robustness.main(args, runner=runner) == 0
+  assert robustness_cli.main(args, runner=runner) == 0
   assert {_flag(a, "name") for a in runner.calls} == {"dp"} and len(runner.calls) == 3
   out = capsys.readouterr().out
   assert "vdp / poke_cube / seed 0 / camera: skipped, no checkpoint" in out
@@ -293,13 +293,13 @@ class StandInWithDraws(StandIn):
     rc = super().__call__(argv, log_path)
     out, name, seed = _flag(argv, "out"), _flag(argv, "name"), int(_flag(argv, "seed")) - 1000
     path = os.path.join(out, f"{TASK}_{name}.json")
-    report = json.loads(open(path).read())
-    report["perturbation_draws"] = (
+    report_json = json.loads(open(path).read())
+    report_json["perturbation_draws"] = (
       {"camera_rot_deg": [[d] for d in CAMERA_DOSES[seed]], "camera_shift_cm": [[0.5]] * EPISODES}
       if os.path.basename(out) == "camera"
       else {}
     )
-    compare._write_json(path, report)
+    write_json(path, report_json)
     return rc
 
 
@@ -313,9 +313,8 @@ def test_dose_bins_count_by_hand(tmp_path):
   assert _main(tmp_path, StandInWithDraws()) == 0
   saved = json.loads((tmp_path / "robustness.json").read_text())
   assert "noise" not in saved["summary"]["dose"][TASK]  # image noise: no per-reset draw
-  dose = robustness.dose_summary(
-    saved["records"], METHODS, [TASK], robustness.parse_levels([lv.split("=", 1)[1] for lv in LEVELS]), bins=2
-  )[TASK]["camera"]
+  levels = [lv.name for lv in robustness.parse_levels([lv.split("=", 1)[1] for lv in LEVELS])]
+  dose = stats.dose_summary(saved["records"], METHODS, [TASK], levels, bins=2)[TASK]["camera"]
   assert dose["draw"] == "camera_rot_deg" and dose["edges"] == [1.0, 4.5, 8.0]
   dp, vdp = dose["methods"]["dp"], dose["methods"]["vdp"]
   strip = lambda bins: [{k: v for k, v in b.items() if k != "median_dose"} for b in bins]  # noqa: E731
@@ -356,13 +355,13 @@ def test_reports_without_draws_get_them_from_their_reset_seed(tmp_path):
   robustness.run_points(points, StandIn(), log=lambda *_: None)
   camera = next(p for p in points if p["level"] == "camera")
   assert robustness.read_point(camera)["draws"] == {}  # no config.json: no cameras to count
-  compare._write_json(os.path.join(camera["run_dir"], "config.json"), {"model": {"num_cameras": 1}})
+  write_json(os.path.join(camera["run_dir"], "config.json"), {"model": {"num_cameras": 1}})
   record = robustness.read_point(camera)
   env = envs.make(
     TASK,
     render=False,
     wrist_camera=False,
-    perturbation=robustness.Perturbation.parse(LEVELS[0].split("=", 2)[2]),
+    perturbation=Perturbation.parse(LEVELS[0].split("=", 2)[2]),
   )
   expected = rollout.perturbation_draws(env, rollout.EvalConfig(num_episodes=EPISODES, seed=1000))
   assert record["draws"] == expected and np.asarray(expected["camera_rot_deg"]).shape == (EPISODES, 1)
@@ -389,13 +388,13 @@ class StandInWithRewrites(StandIn):
     rc = super().__call__(argv, log_path)
     out, name = _flag(argv, "out"), _flag(argv, "name")
     path = os.path.join(out, f"{TASK}_{name}.json")
-    report = json.loads(open(path).read())
-    report["perturbation_draws"] = {}
+    report_json = json.loads(open(path).read())
+    report_json["perturbation_draws"] = {}
     if os.path.basename(out) == "language":
-      report["perturbation_draws"] = {"instruction_index": [0, 1, 0, 1]}
-      report["instructions"] = ["push it there", "move the block"]
-      report["instruction_cosine"] = [0.9, 0.45]
-    compare._write_json(path, report)
+      report_json["perturbation_draws"] = {"instruction_index": [0, 1, 0, 1]}
+      report_json["instructions"] = ["push it there", "move the block"]
+      report_json["instruction_cosine"] = [0.9, 0.45]
+    write_json(path, report_json)
     return rc
 
 
@@ -406,7 +405,7 @@ def test_language_level_counts_each_rewrite_by_hand(tmp_path):
   _make_runs(tmp_path)
   runner = StandInWithRewrites()
   args = [f"--workdir={tmp_path}", "--methods=dp,vdp", f"--tasks={TASK}", "--seeds=0,1"]
-  assert robustness.main(args + ["--level=language=paraphrase=true"], runner=runner) == 0
+  assert robustness_cli.main(args + ["--level=language=paraphrase=true"], runner=runner) == 0
   assert all(
     _flag(c, "perturb") == "paraphrase=true"
     for c in runner.calls

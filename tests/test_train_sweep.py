@@ -1,19 +1,21 @@
-"""launch/sweep.py: grid expansion, learning-rate scaling, cluster commands, local runs, summary."""
+"""launch/sweep.py and vdp_jax.experiments.sweep: grid expansion, learning-rate scaling, cluster
+commands, local runs, summary."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
 import sys
 
+import launch_scripts
 import pytest
 import test_train_utils as tu
 
-_spec = importlib.util.spec_from_file_location("sweep", os.path.join(tu.ROOT, "launch", "sweep.py"))
-sweep = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(sweep)
+from vdp_jax.eval import report
+from vdp_jax.experiments import sweep
+
+sweep_cli = launch_scripts.load("sweep")
 
 
 def test_grid_is_the_cartesian_product_in_order():
@@ -54,7 +56,7 @@ def test_lr_scaling_rules_and_commands():
 
 
 def test_print_mode_writes_cluster_commands(capsys):
-  code = sweep.main(
+  code = sweep_cli.main(
     [
       "--config=configs/mjx.py:poke_cube",
       "--workdir=/runs/s",
@@ -79,7 +81,7 @@ def test_summary_table_reads_last_metrics(tmp_path):
       f.write(json.dumps({"step": 10, "train/loss": loss, "eval/poke_cube/success_rate": 0.75}) + "\n")
       f.write('{"step": 11, "train/lo')  # a line cut by a killed run is ignored
   os.makedirs(tmp_path / "empty")
-  table = sweep.format_table(sweep.summary_rows(str(tmp_path)))
+  table = report.sweep_table(sweep.summary_rows(str(tmp_path)))
   lines = table.splitlines()
   assert lines[0] == "| run | status | step | train/loss | eval/poke_cube/success_rate |"
   assert lines[2] == "| a | done | 10 | 0.5 | 0.75 |" and lines[3] == "| b | done | 10 | 0.25 | 0.75 |"

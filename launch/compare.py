@@ -77,7 +77,8 @@ import time
 from collections.abc import Sequence
 
 from vdp_jax.eval import report
-from vdp_jax.experiments import compare, runner as runners
+from vdp_jax.experiments import compare
+from vdp_jax.experiments import runner as runners
 from vdp_jax.experiments.compare import DEFAULT_METHODS, TASKS
 
 
@@ -168,7 +169,9 @@ def main(argv: Sequence[str] | None = None, runner: runners.Runner | None = None
     t0 = time.time()
     cache = os.path.join(workdir, "jax_cache") if args.jax_cache is None else args.jax_cache
     with runners.forwarding_sigterm():
-      records = compare.run_local(plan, runner or runners.subprocess_runner(cache), shard=shard, summary_name=name)
+      records = compare.run_local(
+        plan, runner or runners.subprocess_runner(cache), shard=shard, summary_name=name
+      )
   except ValueError as err:
     parser.error(str(err))
   except runners.Interrupted as stop:

@@ -102,7 +102,8 @@ def main(argv: Sequence[str] | None = None, runner: runners.Runner | None = None
     # Absolute: the evaluations run from the repository root, wherever this was called from.
     args.workdir = os.path.abspath(args.workdir)
     points = robustness.build_points(args.workdir, methods, tasks, seeds, levels, args.episodes)
-    finished = [robustness.read_point(p) for p in points]  # a report made otherwise fails here, before any run
+    # A report made with other settings fails here, before anything runs.
+    finished = [robustness.read_point(p) for p in points]
   except (ValueError, FileNotFoundError) as err:
     parser.error(str(err))
 

@@ -356,7 +356,8 @@ def test_stage_tables_average_the_seeds_subgoal_rates_by_hand(tmp_path, capsys):
   # From evaluation reports on disk to compare.md: read_run carries subgoal_rates through.
   report_file = tmp_path / "runs/volumedp/insert_peg/seed0/eval_final/insert_peg_volumedp.json"
   _write(
-    str(report_file), {"success_rate": 0.0, "episodes": 8, "errors": [], "subgoal_rates": {"peg_lifted": 0.25}}
+    str(report_file),
+    {"success_rate": 0.0, "episodes": 8, "errors": [], "subgoal_rates": {"peg_lifted": 0.25}},
   )
   assert compare_cli.main([f"--workdir={tmp_path}", "--summary_only"]) == 0
   assert "| VolumeDP | 25.0 | 0.0 |\n" in (tmp_path / "compare.md").read_text()

@@ -16,7 +16,7 @@ import pytest
 
 from vdp_jax.envs.perturb import Perturbation
 from vdp_jax.eval import report, stats
-from vdp_jax.eval.artifacts import write_json
+from vdp_jax.eval.artifacts import read_json, write_json
 from vdp_jax.experiments import compare, robustness
 
 robustness_cli = launch_scripts.load("robustness")
@@ -228,7 +228,7 @@ def test_reports_made_otherwise_are_refused_before_anything_runs(tmp_path, capsy
   os.remove(os.path.join(directory, "robustness", "camera", f"{TASK}_dp.json"))
   assert robustness_cli.main([*args, "--episodes=4"], runner=runner) == 0
   short = compare.report_path(directory, TASK, "dp")
-  report_json = json.loads(open(short, encoding="utf-8").read())
+  report_json = read_json(short)
   report_json["success"] = report_json["success"][:2]
   write_json(short, report_json)
   rerun = StandIn()
@@ -293,7 +293,7 @@ class StandInWithDraws(StandIn):
     rc = super().__call__(argv, log_path)
     out, name, seed = _flag(argv, "out"), _flag(argv, "name"), int(_flag(argv, "seed")) - 1000
     path = os.path.join(out, f"{TASK}_{name}.json")
-    report_json = json.loads(open(path).read())
+    report_json = read_json(path)
     report_json["perturbation_draws"] = (
       {"camera_rot_deg": [[d] for d in CAMERA_DOSES[seed]], "camera_shift_cm": [[0.5]] * EPISODES}
       if os.path.basename(out) == "camera"
@@ -317,7 +317,7 @@ def test_dose_bins_count_by_hand(tmp_path):
   dose = stats.dose_summary(saved["records"], METHODS, [TASK], levels, bins=2)[TASK]["camera"]
   assert dose["draw"] == "camera_rot_deg" and dose["edges"] == [1.0, 4.5, 8.0]
   dp, vdp = dose["methods"]["dp"], dose["methods"]["vdp"]
-  strip = lambda bins: [{k: v for k, v in b.items() if k != "median_dose"} for b in bins]  # noqa: E731
+  strip = lambda bins: [{k: v for k, v in b.items() if k != "median_dose"} for b in bins]
   assert strip(dp["bins"]) == [
     {"episodes": 4, "nominal": 4, "perturbed": 1, "lost": 3, "gained": 0},
     {"episodes": 4, "nominal": 1, "perturbed": 0, "lost": 1, "gained": 0},
@@ -365,7 +365,7 @@ def test_reports_without_draws_get_them_from_their_reset_seed(tmp_path):
   )
   expected = rollout.perturbation_draws(env, rollout.EvalConfig(num_episodes=EPISODES, seed=1000))
   assert record["draws"] == expected and np.asarray(expected["camera_rot_deg"]).shape == (EPISODES, 1)
-  saved = json.loads(open(camera["report"]).read())
+  saved = read_json(camera["report"])
   assert saved["perturbation_draws"] == expected and saved["perturbation_draws_recomputed"] is True
 
 
@@ -388,7 +388,7 @@ class StandInWithRewrites(StandIn):
     rc = super().__call__(argv, log_path)
     out, name = _flag(argv, "out"), _flag(argv, "name")
     path = os.path.join(out, f"{TASK}_{name}.json")
-    report_json = json.loads(open(path).read())
+    report_json = read_json(path)
     report_json["perturbation_draws"] = {}
     if os.path.basename(out) == "language":
       report_json["perturbation_draws"] = {"instruction_index": [0, 1, 0, 1]}

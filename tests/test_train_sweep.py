@@ -129,7 +129,13 @@ def test_local_sweep_runs_each_point_and_summarises(tmp_path_factory, tmp_path):
 def test_string_overrides_are_passed_bare():
   """config_flags keeps quotes of a str field: --config.eval.sampler='ddpm' would set "'ddpm'"."""
   runs = sweep.build_runs(
-    "configs/mjx.py:poke_cube", "/tmp/w", [("eval.sampler", ["ddpm"])], {"data.paths": ("a",)}, "none", None, None
+    "configs/mjx.py:poke_cube",
+    "/tmp/w",
+    [("eval.sampler", ["ddpm"])],
+    {"data.paths": ("a",)},
+    "none",
+    None,
+    None,
   )
   argv = runs[0]["argv"]
   assert "--config.eval.sampler=ddpm" in argv and "--config.data.paths=('a',)" in argv

@@ -105,8 +105,10 @@ def format_subgoals(summary: Mapping[str, Any], methods: Sequence[Method], tasks
     if not lines:
       lines += [
         "",
-        "Intermediate stages: % of evaluation episodes that ever reached each, mean over the finished seeds "
-        "whose reports have them (the success column: over all finished seeds).",
+        (
+          "Intermediate stages: % of evaluation episodes that ever reached each, mean over the finished seeds "
+          "whose reports have them (the success column: over all finished seeds)."
+        ),
       ]
     lines += ["", f"{task_label(task)}:", "", "| Method | " + " | ".join(stages) + " | success |"]
     lines.append("|---|" + "---:|" * (len(stages) + 1))
@@ -130,8 +132,10 @@ def format_funnel(
     if not lines:
       lines += [
         "",
-        "Stage by stage, over the seeds with per-episode stages: of the episodes that reached the previous "
-        "stage (the first: of all episodes), how many reached this one too.",
+        (
+          "Stage by stage, over the seeds with per-episode stages: of the episodes that reached the previous "
+          "stage (the first: of all episodes), how many reached this one too."
+        ),
       ]
     stages = next(iter(by_method.values()))["stages"]
     lines += ["", f"{task_label(task)}:", "", "| Method | seeds | " + " | ".join(stages) + " |"]
@@ -152,9 +156,11 @@ def format_paired(pairs: Sequence[Mapping[str, Any]], methods: Sequence[Method])
   label = {m.name: m.label for m in methods}
   lines = [
     "",
-    f"Paired against {label[pairs[0]['reference']]} over the same evaluation resets: episodes that succeed "
-    "only with the reference, only with the method, with both; p: exact two-sided sign test on the "
-    "episodes where they differ.",
+    (
+      f"Paired against {label[pairs[0]['reference']]} over the same evaluation resets: episodes that succeed "
+      "only with the reference, only with the method, with both; p: exact two-sided sign test on the "
+      "episodes where they differ."
+    ),
     "",
     "| Method | Task | seeds | only reference | only method | both | p |",
     "|---|---|---|---:|---:|---:|---:|",
@@ -392,8 +398,10 @@ def robustness_markdown(
   lines = [
     "# Robustness: success rate (%) under perturbation (the form of the paper's Table III)",
     "",
-    f"Seeds {', '.join(map(str, summary['seeds']))}; mean ± sample std over the seeds that finished. "
-    "Levels (vdp_jax.envs.Perturbation):",
+    (
+      f"Seeds {', '.join(map(str, summary['seeds']))}; mean ± sample std over the seeds that finished. "
+      "Levels (vdp_jax.envs.Perturbation):"
+    ),
     "",
   ]
   lines += [f"- `{lv.name}`: " + (f"`{lv.spec}`" if lv.spec else "the task as trained") for lv in levels]
@@ -412,8 +420,10 @@ def robustness_markdown(
       lines.append(f"| {method_label(method)} | " + " | ".join(cells) + f" | {mean_text} |")
     lines += [
       "",
-      "Against nominal, the same resets (episodes pooled over seeds): episodes lost / gained, the "
-      "sign-test p of those, and the successes kept (perturbed successes over nominal ones).",
+      (
+        "Against nominal, the same resets (episodes pooled over seeds): episodes lost / gained, the "
+        "sign-test p of those, and the successes kept (perturbed successes over nominal ones)."
+      ),
       "",
       "| Method | " + " | ".join(lv.name for lv in levels[1:]) + " |",
       "|---|" + "---:|" * (len(levels) - 1),
@@ -447,9 +457,11 @@ def instruction_markdown(told: Mapping[str, Any], methods: Sequence[str], tasks:
         "",
         f"## {task_label(task)}: by instruction ({level})",
         "",
-        "Successes kept under each rewrite of the instruction (perturbed over nominal successes on the "
-        "same resets, pooled over seeds; nominal successes in brackets; lost / gained, sign-test p); "
-        "cosine: the rewrite's embedding against the trained-with one.",
+        (
+          "Successes kept under each rewrite of the instruction (perturbed over nominal successes on the "
+          "same resets, pooled over seeds; nominal successes in brackets; lost / gained, sign-test p); "
+          "cosine: the rewrite's embedding against the trained-with one."
+        ),
         "",
         "| Told | cosine | " + " | ".join(method_label(m) for m in shown) + " |",
         "|---|---:|" + "---:|" * len(shown),
@@ -480,10 +492,12 @@ def dose_markdown(dose: Mapping[str, Any], methods: Sequence[str], tasks: Sequen
       "",
       f"## {task_label(task)}: by perturbation size",
       "",
-      "Episodes pooled over seeds and split into equal-count bins of each level's draw (the same "
-      "episodes for every method): successes kept per bin (perturbed over nominal successes, with "
-      "nominal successes in brackets), small to large; p: one-sided permutation test that the "
-      "nominal successes lost had larger draws than those kept.",
+      (
+        "Episodes pooled over seeds and split into equal-count bins of each level's draw (the same "
+        "episodes for every method): successes kept per bin (perturbed over nominal successes, with "
+        "nominal successes in brackets), small to large; p: one-sided permutation test that the "
+        "nominal successes lost had larger draws than those kept."
+      ),
       "",
       "| Level | draw: bin edges | Method | kept per bin | p |",
       "|---|---|---|---|---:|",
@@ -615,7 +629,9 @@ def levels_figure(records: Sequence[Mapping[str, Any]], tasks: Sequence[str], le
       chosen = next((have[(*run, level.name)] for run in complete + runs if (*run, level.name) in have), None)
       if chosen is not None:
         frame = iio.imread(gif(chosen), index=0)
-        panels.append((f"{task_label(task)}: {level.name} ({chosen['method']}, seed {chosen['seed']})", frame))
+        panels.append(
+          (f"{task_label(task)}: {level.name} ({chosen['method']}, seed {chosen['seed']})", frame)
+        )
   if not panels:
     return None
   plt = _pyplot()

@@ -250,7 +250,9 @@ def level_summary(
       row = {}
       for level in levels:
         done = [
-          by_key[k] for s in seeds if (k := (task, method, s, level)) in by_key and by_key[k]["status"] == "done"
+          by_key[k]
+          for s in seeds
+          if (k := (task, method, s, level)) in by_key and by_key[k]["status"] == "done"
         ]
         rates = [r["success_rate"] for r in done]
         mean, std = mean_and_std(rates)
@@ -259,7 +261,9 @@ def level_summary(
           "seeds": [r["seed"] for r in done],
           "mean": mean,
           "std": std,
-          "failed": sum(1 for s in seeds if by_key.get((task, method, s, level), {}).get("status") == "failed"),
+          "failed": sum(
+            1 for s in seeds if by_key.get((task, method, s, level), {}).get("status") == "failed"
+          ),
         }
         if level != nominal:
           counts = [0, 0, 0, 0]

@@ -410,7 +410,8 @@ def read_run(directory: str, method: str, task: str, seed: int) -> dict[str, Any
       # so they can be compared episode by episode (paired_comparisons).
       episode_success=[bool(x) for x in evaluation.get("success", [])],
       episode_subgoals={
-        stage: [bool(x) for x in reached] for stage, reached in (evaluation.get("subgoals_reached") or {}).items()
+        stage: [bool(x) for x in reached]
+        for stage, reached in (evaluation.get("subgoals_reached") or {}).items()
       },
       eval_seed=evaluation.get("seed"),
     )

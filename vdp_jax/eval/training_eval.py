@@ -103,14 +103,14 @@ class MJXEvaluator:
     and tokens) of the spatial-token weights for the first evaluation episode's first observation."""
     from vdp_jax.eval import rollout  # pylint: disable=import-outside-toplevel
 
+    if not self.policy.has_token_weights:  # baselines and ablations without learned weights
+      return None
     state = jax.vmap(self.env.reset)(jax.random.split(jax.random.PRNGKey(self.eval_config.seed), 1))
     keys = ["state"] + [
       f"{k}_{c}" for c in self.env.camera_names for k in ("image", "intrinsics", "extrinsics")
     ]
     history = {k: jnp.repeat(state.obs[k][:, None], self.eval_config.num_frames, axis=1) for k in keys}
     obs = rollout.policy_observation(self.env, history, self.text[None])
-    if not hasattr(self.policy, "token_weights"):  # baselines and ablations without learned weights
-      return None
     weights = np.asarray(jax.device_get(self.policy.token_weights(params, obs)))[0]  # (N, X, Y, Z)
     if weights.ndim != 4:  # image-representation ablation: (N, V, h, w), not a volume
       return None

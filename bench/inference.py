@@ -1,16 +1,16 @@
-"""Action-chunk latency and throughput of VolumeDPPolicy.sample_actions, with the encoder / loop split.
+"""Action-chunk latency and throughput of Policy.sample_actions, with the encoder / loop split.
 
     python bench/inference.py --size=paper --dtype=bfloat16 --batch=1 --out=bench/results/inference_bf16_b1.json
     python bench/inference.py --size=paper --dtype=bfloat16 --batch=256 --iters=5 --out=bench/results/inference_bf16_b256.json
     python bench/inference.py --size=tiny --batch=1,2 --iters=2     # CPU smoke run
 
 For every dtype, batch and sampler (default DDPM-100, the paper's, and DDIM-10):
-  chunk      one call of ``VolumeDPPolicy.sample_actions`` (one jitted program: observation
+  chunk      one call of ``Policy.sample_actions`` (one jitted program: observation
              encoder + the whole denoising ``lax.scan``), observation already on the device;
              the median wall time over --iters calls after compile and one warm-up call, and
              chunks/s = batch / that time (batch 1: the latency a robot waits for each chunk;
              batch 256: throughput, e.g. for parallel evaluation).
-  encoder    ``VolumeDPModel.encode`` alone (ResNet-18 GN, volume, token learner, text and proprio
+  encoder    ``Policy.encode`` alone (ResNet-18 GN, volume, token learner, text and proprio
              tokens, the decoder's observation encoder): what runs once per chunk.
   loop       ``diffusion.sample`` alone over a precomputed conditioning: num_steps denoiser passes.
 The three are separate jitted programs timed the same way, so encoder + loop ~= chunk; the JSON
@@ -28,17 +28,15 @@ import functools
 import json
 import os
 import statistics
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from vdp_jax.presets import model_config  # noqa: E402
 from vdp_jax import diffusion  # noqa: E402
-from vdp_jax.models.policy import VolumeDPModel, VolumeDPPolicy  # noqa: E402
+from vdp_jax.models import Policy, make_policy  # noqa: E402
 
 
 def _median_ms(fn, iters: int) -> float:
@@ -59,7 +57,7 @@ def _first_call_s(fn) -> float:
   return seconds
 
 
-def init_params(policy: VolumeDPPolicy):
+def init_params(policy: Policy):
   """``policy.init`` compiled at XLA backend optimisation level 0: it runs once and is not timed,
   and its ~700 small initialiser fusions otherwise take longer to compile than the sampling
   program itself (tiny config on the shared 2-core CPU: 25 s, against 6-11 s at level 0). An
@@ -69,7 +67,7 @@ def init_params(policy: VolumeDPPolicy):
   return compiled(key)
 
 
-def split_programs(policy: VolumeDPPolicy):
+def split_programs(policy: Policy):
   """(encoder(params, obs) -> cond, loop(params, cond, rng, num_steps, sampler) -> actions), jitted.
 
   Together they compute what ``policy.sample_actions`` does in one program (``_sample``).
@@ -78,17 +76,13 @@ def split_programs(policy: VolumeDPPolicy):
 
   @jax.jit
   def encoder(params, obs):
-    # _state_in is the policy's own state normalisation, so both paths see the same input.
-    cond, _, _ = policy.model.apply(
-      {"params": params}, obs, policy._state_in(obs), method=VolumeDPModel.encode
-    )
-    return cond  # (depth, B, width)
+    context, _ = policy.encode(params, obs)
+    return context  # (depth, B, width)
 
   @functools.partial(jax.jit, static_argnames=("num_steps", "sampler"))
   def loop(params, cond, rng, num_steps, sampler):
     def denoise_fn(x, t):
-      eps = policy.model.apply({"params": params}, x, t, cond, method=VolumeDPModel.denoise)
-      return eps.astype(jnp.float32)
+      return policy.denoise(params, x, t, cond)
 
     shape = (cond.shape[1], c.action_horizon, c.action_dim)
     x0 = diffusion.sample(
@@ -199,7 +193,7 @@ def main(argv=None):
     c = model_config(a.size)
     c.dtype = dtype
     c.num_cameras = a.cameras
-    policy = VolumeDPPolicy(c)
+    policy = make_policy(c)
     if params is None:  # float32 parameters whatever the compute dtype: one init serves all
       params = init_params(policy)
     encoder, loop = split_programs(policy)

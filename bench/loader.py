@@ -18,13 +18,11 @@ import json
 import os
 import platform
 import resource
-import sys
 import tempfile
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from vdp_jax.data import loader as loader_lib  # noqa: E402
 from vdp_jax.data import rlds, transforms  # noqa: E402

@@ -18,16 +18,14 @@ import argparse
 import json
 import math
 import os
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from vdp_jax.presets import model_config  # noqa: E402
-from vdp_jax.models.policy import VolumeDPPolicy  # noqa: E402
+from vdp_jax.models import make_policy  # noqa: E402
 
 
 def backbone_flops(c) -> float:
@@ -128,7 +126,7 @@ def main(argv=None):
 
   c = model_config(args.size)
   c.num_cameras = args.cameras
-  policy = VolumeDPPolicy(c)
+  policy = make_policy(c)
   params = jax.eval_shape(policy.init, jax.random.key(0))
   groups = {
     "backbone": params["backbone"],
@@ -152,11 +150,10 @@ def main(argv=None):
     for k, v in policy.fake_batch(args.batch).items()
   }
   key = jax.random.key(0)
-  state = jax.ShapeDtypeStruct((args.batch, c.state_dim), jnp.float32)
   noisy = jax.ShapeDtypeStruct((args.batch, c.action_horizon, c.action_dim), jnp.float32)
   t = jax.ShapeDtypeStruct((args.batch,), jnp.int32)
-  forward = jax.jit(lambda p, o, s, x, k: policy.model.apply({"params": p}, o, s, x, k)[0]).lower(
-    params, batch, state, noisy, t
+  forward = jax.jit(lambda p, o, x, k: policy.denoise(p, x, k, policy.encode(p, o)[0])).lower(
+    params, batch, noisy, t
   )
   train = jax.jit(jax.grad(lambda p, b, r: policy.compute_loss(p, b, r)[0])).lower(params, batch, key)
   xla_fwd, xla_train = xla_flops(forward), xla_flops(train)

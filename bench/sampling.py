@@ -77,19 +77,17 @@ import functools
 import json
 import os
 import statistics
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from vdp_jax.presets import model_config  # noqa: E402
 from vdp_jax import geometry  # noqa: E402
 from vdp_jax.models import volume as volume_lib  # noqa: E402
-from vdp_jax.models.policy import VolumeDPPolicy  # noqa: E402
+from vdp_jax.models import make_policy  # noqa: E402
 from vdp_jax.ops import sampling  # noqa: E402
 
 SIZES = {
@@ -202,7 +200,7 @@ def make_inputs(size: dict, batch: int, dtype, uv_kind: str, seed: int = 0) -> d
   """Attention inputs (device arrays) and the sampler inputs derived from them as volume.py does.
 
   Reference points are the voxel centres of the paper config's bounds projected by the test
-  camera of ``VolumeDPPolicy.fake_obs`` (``uv_kind='projected'``: neighbouring voxels sample
+  camera of ``Policy.fake_obs`` (``uv_kind='projected'``: neighbouring voxels sample
   neighbouring pixels, as in the model; the same camera for every sample and frame, as with a
   fixed camera) or uniform over the map and a pixel around it (``'uniform'``); offsets are the
   ring initialisation plus N(0, 1) pixels; weights a softmax of N(0, 1) logits. Drawn with numpy
@@ -216,7 +214,7 @@ def make_inputs(size: dict, batch: int, dtype, uv_kind: str, seed: int = 0) -> d
   n = centers.shape[0]
   rng = np.random.default_rng(seed)
   if uv_kind == "projected":
-    obs = VolumeDPPolicy(c).fake_obs(1)
+    obs = make_policy(c).fake_obs(1)
     uv, valid = jax.jit(volume_lib.project_reference_points, static_argnums=(3, 4))(
       centers, obs["intrinsics"][:, -1:, 0], obs["extrinsics"][:, -1:, 0], tuple(c.image_hw), (hw, hw)
     )

@@ -17,16 +17,14 @@ import gzip
 import glob
 import json
 import os
-import sys
 import time
 
 import jax
 import optax
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from vdp_jax.presets import model_config  # noqa: E402
-from vdp_jax.models.policy import VolumeDPPolicy  # noqa: E402
+from vdp_jax.models import make_policy  # noqa: E402
 
 
 def apply_overrides(c, overrides):
@@ -75,7 +73,7 @@ def bench_one(size, batch, dtype, cameras, iters, peak_tflops, overrides=(), pro
   c.dtype = dtype
   c.num_cameras = cameras
   apply_overrides(c, overrides)
-  policy = VolumeDPPolicy(c)
+  policy = make_policy(c)
   params = policy.init(jax.random.key(0))
   tx = optax.adamw(1e-4)
   opt_state = tx.init(params)

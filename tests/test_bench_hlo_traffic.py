@@ -1,15 +1,14 @@
 """bench/hlo_traffic.py: per-kernel bytes of a compiled program, checked on hand-counted programs."""
 
 import json
-import os
 import sys
 
 import jax
 import jax.numpy as jnp
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "bench"))
-import hlo_traffic  # noqa: E402
+import scripts
+hlo_traffic = scripts.load("hlo_traffic", "bench")
 
 
 def test_elementwise_kernel_reads_and_writes_its_arrays():

@@ -1,12 +1,11 @@
 """bench/model_size.py: the hand FLOP count agrees with XLA's cost analysis (tiny config)."""
 
 import json
-import os
 import sys
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "bench"))
+import scripts
 
-import model_size  # noqa: E402
+model_size = scripts.load("model_size", "bench")
 
 
 def test_hand_count_matches_xla_cost_analysis(tmp_path, capsys):

@@ -6,13 +6,12 @@ reference (main() exits otherwise) and the inference split must reproduce the ch
 
 import json
 import math
-import os
 import sys
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "bench"))
+import scripts
 
-import inference  # noqa: E402
-import sampling as sampling_bench  # noqa: E402
+inference = scripts.load("inference", "bench")
+sampling_bench = scripts.load("sampling", "bench")
 
 
 def _finite_positive(row, keys):

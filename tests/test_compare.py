@@ -11,7 +11,7 @@ import sys
 import threading
 import time
 
-import launch_scripts
+import scripts
 import pytest
 
 from vdp_jax.eval import report, stats
@@ -20,7 +20,7 @@ from vdp_jax.experiments import runner as runners
 from vdp_jax.experiments.compare import Method
 
 ROOT = runners.REPO_ROOT
-compare_cli = launch_scripts.load("compare")
+compare_cli = scripts.load("compare")
 
 
 # ----------------------------------------------------------------------------- parsing

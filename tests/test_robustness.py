@@ -10,7 +10,7 @@ import json
 import os
 
 import imageio.v3 as iio
-import launch_scripts
+import scripts
 import numpy as np
 import pytest
 
@@ -19,7 +19,7 @@ from vdp_jax.eval import report, stats
 from vdp_jax.eval.artifacts import read_json, write_json
 from vdp_jax.experiments import compare, robustness
 
-robustness_cli = launch_scripts.load("robustness")
+robustness_cli = scripts.load("robustness")
 
 TASK = "poke_cube"
 METHODS = ("dp", "vdp")

@@ -90,8 +90,8 @@ def test_eight_devices_match_one_device(micro):
         loss = jnp.mean((b["x"] @ p["w"] + p["b"] - b["y"]) ** 2)
         return loss, {{"diffusion_loss": loss}}
 
-    from vdp_jax import presets as common
-    c = common.train_config("tiny")
+    from vdp_jax import presets
+    c = presets.train_config("tiny")
     c.sharding.fsdp_min_size = 64
     toy = {{"x": np.random.default_rng(0).normal(size=(16, 16)).astype(np.float32),
             "y": np.random.default_rng(1).normal(size=(16, 8)).astype(np.float32)}}

@@ -97,9 +97,9 @@ class _LinearPolicy:
 
 
 def _toy_config():
-  from vdp_jax import presets as common
+  from vdp_jax import presets
 
-  c = common.train_config("tiny")
+  c = presets.train_config("tiny")
   c.total_steps = 10
   c.optim.warmup_steps = 0
   c.optim.lr = 0.1

@@ -8,14 +8,14 @@ import os
 import subprocess
 import sys
 
-import launch_scripts
+import scripts
 import pytest
 import test_train_utils as tu
 
 from vdp_jax.eval import report
 from vdp_jax.experiments import sweep
 
-sweep_cli = launch_scripts.load("sweep")
+sweep_cli = scripts.load("sweep")
 
 
 def test_grid_is_the_cartesian_product_in_order():

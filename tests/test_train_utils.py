@@ -13,16 +13,15 @@ import sys
 import textwrap
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "tests", "data"))
 
 from data_fixtures import TEXT_DIM, fake_embed, make_episode
 
 # The smallest VolumeDP that runs every code path (16x16 images, a 4^3 volume, one decoder block).
 MICRO_CONFIG = """
-from vdp_jax import presets as common
+from vdp_jax import presets
 
 def get_config(arg=None):
-  c = common.train_config("tiny")
+  c = presets.train_config("tiny")
   m = c.model
   m.text_dim = {text_dim}
   m.image_hw = (16, 16)

@@ -33,6 +33,8 @@ PY=${PY:-python3}; STEPS=${STEPS:-2000}; TRAIN_S=${TRAIN_S:-470}; EVAL_EP=${EVAL
 W=${W:-/tmp/cmp}; OUT=${OUT:-runs/compare_gpu}; mkdir -p "$W/data" "$OUT"; L=$OUT/log.txt
 METHODS=${METHODS:-"volumedp,dit_block_policy,dp_small=diffusion_policy;model.unet.down_dims=(64,128,256)"}
 read -r -a TASKS <<< "${TASKS:-poke_cube place_sphere hook_cube stack_pyramid insert_peg}"
+# The package runs from this checkout uninstalled: the repository root is on the import path.
+export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_COMPILATION_CACHE_DIR=$W/jax_cache
 nvidia-smi --query-gpu=name,memory.total --format=csv >> "$L" 2>&1
 echo "=== $(date +%T) collect" >> "$L"

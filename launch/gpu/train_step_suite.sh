@@ -11,6 +11,8 @@
 # keeps what finished; everything printed goes to $OUT/log.txt. Needs ml-collections beside jax.
 set -u
 OUT=${OUT:-runs/gpu_suite}; mkdir -p "$OUT"
+# The package runs from this checkout uninstalled: the repository root is on the import path.
+export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.92}
 PY=${PY:-python3}
 L=$OUT/log.txt

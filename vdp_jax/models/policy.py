@@ -252,23 +252,25 @@ class Policy:
     return normalize(actions.astype(jnp.float32), *self._action_range)
 
   # ----------------------------------------------------------------------------- networks
-  def _encode(self, params, obs) -> tuple[jax.Array, Aux]:
-    """(head context, Aux): the encoder, then the head's once-per-observation conditioning."""
+  def encode(self, params, obs: Mapping[str, jax.Array]) -> tuple[Any, Aux]:
+    """(head context, Aux): the encoder, then the head's once-per-observation conditioning
+    (DiT head: (depth, B, D); U-Net head: the global vector (B, G)). Traceable; no shape check."""
     cond, aux = self.encoder.apply({"params": params}, obs, self._state_in(obs))
     return self.head.apply({"params": params}, cond, method="condition"), aux
 
-  def _head(self, params, actions, timesteps, context) -> jax.Array:
-    """The head at one step: (B, Ha, A), (B,) int, context -> (B, Ha, A) float32."""
+  def denoise(self, params, actions: jax.Array, timesteps: jax.Array, context: Any) -> jax.Array:
+    """The head at one diffusion step: (B, Ha, A), (B,) int, context of `encode` -> (B, Ha, A)
+    float32 (the predicted noise; the predicted chunk for a regression method)."""
     return self.head.apply({"params": params}, actions, timesteps, context).astype(jnp.float32)
 
   def _regress(self, params, obs) -> tuple[jax.Array, Aux]:
     """Regression methods: the head once on a zero chunk -> (normalised chunk (B, Ha, A), Aux)."""
     c = self.config
-    context, aux = self._encode(params, obs)
+    context, aux = self.encode(params, obs)
     b = obs[schema.IMAGES].shape[0]
     zeros = jnp.zeros((b, c.action_horizon, c.action_dim), jnp.float32)
     steps = jnp.full((b,), self.method.regression_timestep, jnp.int32)
-    return self._head(params, zeros, steps, context), aux
+    return self.denoise(params, zeros, steps, context), aux
 
   # ----------------------------------------------------------------------------- API
   def init(self, rng: jax.Array, batch_size: int = 1):
@@ -319,8 +321,8 @@ class Policy:
       noise = jax.random.normal(noise_rng, x0.shape, jnp.float32)
       t = jax.random.randint(t_rng, (x0.shape[0],), 0, c.diffusion.num_train_steps)
       noisy = diffusion.q_sample(self.schedule, x0, t, noise)
-      context, aux = self._encode(params, batch)
-      name, loss = "diffusion_loss", diffusion.diffusion_loss(self._head(params, noisy, t, context), noise, mask)
+      context, aux = self.encode(params, batch)
+      name, loss = "diffusion_loss", diffusion.diffusion_loss(self.denoise(params, noisy, t, context), noise, mask)
     weighted_aux, aux_metrics = self.method.aux_loss(batch, aux)
     total = loss if weighted_aux is None else loss + weighted_aux
     return total, {name: loss, **aux_metrics}
@@ -331,9 +333,9 @@ class Policy:
       pred, _ = self._regress(params, obs)
       return unnormalize(jnp.clip(pred, -1.0, 1.0), *self._action_range)
     c = self.config
-    context, _ = self._encode(params, obs)
+    context, _ = self.encode(params, obs)
     x0 = diffusion.sample(
-      lambda x, t: self._head(params, x, t, context),
+      lambda x, t: self.denoise(params, x, t, context),
       self.schedule,
       (obs[schema.IMAGES].shape[0], c.action_horizon, c.action_dim),
       rng,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import sys
 from types import ModuleType
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -15,5 +16,6 @@ def load(name: str, directory: str = "launch") -> ModuleType:
   (its __main__ block not run)."""
   spec = importlib.util.spec_from_file_location(f"{directory}_{name}", os.path.join(ROOT, directory, f"{name}.py"))
   module = importlib.util.module_from_spec(spec)
+  sys.modules[spec.name] = module  # dataclasses resolve their module's globals through sys.modules
   spec.loader.exec_module(module)
   return module

@@ -51,6 +51,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import einops
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -137,7 +138,7 @@ class MultiHeadAttention(nn.Module):
     width = query.shape[-1]
     if width % self.num_heads:
       raise ValueError(f"width {width} must be divisible by num_heads {self.num_heads}")
-    head_dim = width // self.num_heads
+    head_dim = width // self.num_heads  # the packed projection's columns are (head, head_dim)
 
     def project(x, name):
       y = nn.Dense(
@@ -147,7 +148,7 @@ class MultiHeadAttention(nn.Module):
         param_dtype=self.param_dtype,
         name=name,
       )(x)
-      return y.reshape(x.shape[:-1] + (self.num_heads, head_dim))
+      return einops.rearrange(y, "b l (h d) -> b l h d", h=self.num_heads)
 
     q = project(query, "query") * (1.0 / float(np.sqrt(head_dim)))
     k = project(key, "key")
@@ -156,7 +157,7 @@ class MultiHeadAttention(nn.Module):
     # Softmax in float32 so that bf16 compute does not saturate the normaliser.
     weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(self.dtype)
     weights = nn.Dropout(self.dropout)(weights, deterministic=not train)
-    out = jnp.einsum("bhls,bshd->blhd", weights, v).reshape(query.shape[:-1] + (width,))
+    out = einops.rearrange(jnp.einsum("bhls,bshd->blhd", weights, v), "b l h d -> b l (h d)")
     return nn.Dense(
       width,
       kernel_init=_xavier,

@@ -1,0 +1,248 @@
+"""Model and training presets: every field of a vdp_jax config, with its default (plain ConfigDicts).
+
+`model_config(size)` returns the VolumeDP model fields; task configs (libero.py, maniskill.py,
+mjx.py) start from it and override bounds, cameras and image size.
+
+Sizes:
+  paper: Sec. IV-A of the paper: 256x256 images, two frames (t, t-1), 40^3 voxels, C = 32,
+         N = 200 spatial tokens projected to 512, 100 DDPM steps.
+  tiny:  a CPU-sized model for tests and smoke runs (same code paths, small shapes).
+"""
+
+import ml_collections
+
+
+def model_config(size: str = "paper") -> ml_collections.ConfigDict:
+  """VolumeDP model fields; every size is a config field (paper Sec. III, IV-A)."""
+  c = ml_collections.ConfigDict()
+  c.image_hw = (256, 256)  # (H, W) every camera image must have; checked at trace time
+  c.num_cameras = 1
+  c.obs_horizon = 2  # frames t-1, t (oldest first)
+  c.action_horizon = 16  # predicted chunk length
+  c.action_dim = 7
+  c.state_dim = 8
+  c.text_dim = 384  # all-MiniLM-L6-v2 sentence embedding width
+
+  c.backbone = ml_collections.ConfigDict()
+  c.backbone.channels = 32  # C of the paper
+  c.backbone.output_stride = 8
+  c.backbone.width = 64  # ResNet-18 stem width
+
+  c.volume = ml_collections.ConfigDict()
+  c.volume.grid_shape = (40, 40, 40)
+  # Task-specific (Sec. III-A): a cuboid around the objects and the end effector. This default is
+  # LIBERO's table-top workspace in robosuite world coordinates (metres); task configs override.
+  c.volume.bounds = ((-0.3, -0.3, 0.85), (0.3, 0.3, 1.25))
+  c.volume.num_heads = 4
+  c.volume.num_points = 4
+  c.volume.num_layers = 1
+  c.volume.ffn_dim = 64
+  c.volume.remat = False  # recompute each volume layer in the backward pass (pays with >= 2 layers)
+  # Sample the deformable attention this many batch elements at a time (None: whole batch).
+  # Trades memory for time; e.g. 8 at batch 64 (one ad-hoc H100 run of the volume encoder alone:
+  # ~10 GiB less for ~4% more time; not yet a bench/ figure).
+  c.volume.attention_batch_chunk = ml_collections.FieldReference(None, field_type=int)
+  # Bilinear-sampling formulation of the deformable attention (vdp_jax/models/volume.py SAMPLERS):
+  # "gather" (one gather of the 4 corner rows), "stacked" (one row of a corner-stacked table,
+  # float32 scatter-add in a custom VJP) or "fused" (sampling and the sum over views and points
+  # as one op with a custom VJP: no sample-sized tensors); same values, the speed is a bench/
+  # question (BENCHMARKS.md).
+  c.volume.sampler = "gather"
+
+  c.tokens = ml_collections.ConfigDict()
+  c.tokens.num_tokens = 200  # N
+  c.tokens.hidden = 64
+  c.tokens.num_conv_layers = 2
+  # Cubic kernel of the 3D convolutions, and of the last one (the N logits). The paper gives
+  # neither; the 3^3 logit head is 80% of the model's FLOPs at N = 200 (BENCHMARKS.md).
+  c.tokens.kernel = 3
+  c.tokens.logit_kernel = 3
+  c.tokens.aux_weight = 0.1  # weight of the auxiliary BCE on the token weights (Sec. III-B)
+  c.tokens.aux_radius = 0.04  # metres around the eef / gripper-change points marked positive
+  # Not in the paper: (x, y, z) metres in the end-effector frame of a rigidly held tool's working
+  # end, marked positive too (tokens.tool_point); () marks the eef and gripper changes only.
+  # Hook Cube's hook segment is at (0.2, 0.04, 0.0), Poke Cube's peg tip at (0.119, 0.0, 0.0).
+  c.tokens.aux_tool_offset = ()
+
+  c.decoder = ml_collections.ConfigDict()
+  c.decoder.width = 512
+  c.decoder.depth = 6
+  c.decoder.num_heads = 8
+  c.decoder.mlp_ratio = 4
+
+  c.diffusion = ml_collections.ConfigDict()
+  c.diffusion.num_train_steps = 100
+  c.diffusion.beta_schedule = "squaredcos_cap_v2"
+  c.diffusion.sampler = "ddpm"  # or "ddim"
+  c.diffusion.num_inference_steps = 100
+  c.diffusion.clip_sample = True
+
+  c.dtype = "float32"  # compute dtype; "bfloat16" keeps float32 master weights
+
+  # Which policy `vdp_jax.models.methods.make_policy` builds from this config (issue 6):
+  # "volumedp" (the paper), "diffusion_policy" (Chi et al.: ResNet-18 GN + spatial softmax, U-Net-1D
+  # with FiLM), "dit_block_policy" (Dasari et al.: image tokens, transformer encoder, DiT decoder)
+  # or "bc" (deterministic regression of the action chunk on the VolumeDP encoder).
+  c.method = "volumedp"
+  # Ablations of the paper's Table IV, all on the VolumeDP code path (defaults = the full model).
+  c.ablation = ml_collections.ConfigDict()
+  # (b) "image": the 2D feature maps, not the volume, go into the same token generator (same N).
+  c.ablation.representation = "volume"  # "volume" | "image"
+  # (c) "random": N voxels drawn at random; (d) "coarse": every voxel of a coarsened grid
+  # (ablation.coarse_grid); (e) "depth": the N voxels holding the most points of the unprojected
+  # ground-truth depth (policy observation key "depth" (B, T, Ncam, H, W) metres, stacked from
+  # depth_<cam>); "learned": the token learner (Sec. III-B).
+  c.ablation.token_selection = "learned"  # "learned" | "random" | "coarse" | "depth"
+  c.ablation.coarse_grid = (10, 10, 10)  # must divide volume.grid_shape (e.g. (3, 3, 3) for 6^3)
+  c.ablation.random_seed = 0  # seed of the fixed random voxel set of "random"
+  # (g) "concat": all tokens concatenated into one conditioning vector of a single-token decoder;
+  # (h) "conv": 3D convolutions compress the volume into one token (text and proprio folded into
+  # it as in "concat"); "multi_token": the paper.
+  c.ablation.conditioning = "multi_token"  # "multi_token" | "concat" | "conv"
+  # (f) no auxiliary supervision is tokens.aux_weight = 0.
+  # Baselines (vdp_jax/models/methods.py), at Diffusion Policy's image-config sizes. U-Net-1D of
+  # method "diffusion_policy"; its step embedding: 256 as in DP's ConditionalUnet1D default and
+  # robomimic / DROID (DP's hybrid image yaml uses 128).
+  c.unet = ml_collections.ConfigDict()
+  c.unet.down_dims = (512, 1024, 2048)  # action_horizon must be a multiple of 2 ** (levels - 1)
+  c.unet.kernel_size = 5
+  c.unet.n_groups = 8
+  c.unet.step_embed_dim = 256
+  # 2D image encoders of both baselines: ResNet-18 GN (backbone.width) at the full stride 32;
+  # Diffusion Policy: spatial softmax keypoints -> feature_dim per camera; DiT-Block Policy: one
+  # token per feature-map cell, projected to decoder.width (the reference's token_dim = hidden_dim).
+  c.image_encoder = ml_collections.ConfigDict()
+  c.image_encoder.output_stride = 32
+  c.image_encoder.spatial_softmax_keypoints = 32
+  c.image_encoder.feature_dim = 64
+
+  if size == "paper":
+    pass
+  elif size == "tiny":
+    c.image_hw = (32, 32)
+    c.backbone.channels = 16
+    c.backbone.width = 16
+    c.volume.grid_shape = (6, 6, 6)
+    c.ablation.coarse_grid = (3, 3, 3)
+    c.volume.num_heads = 2
+    c.volume.num_points = 2
+    c.volume.ffn_dim = 32
+    c.tokens.num_tokens = 8
+    c.tokens.hidden = 16
+    c.decoder.width = 64
+    c.decoder.depth = 2
+    c.decoder.num_heads = 4
+    c.decoder.mlp_ratio = 2
+    c.action_horizon = 8
+    c.unet.down_dims = (16, 32, 64)
+    c.unet.step_embed_dim = 16
+    c.image_encoder.output_stride = 8  # 4x4 maps of 32x32 images (stride 32 would leave 1x1)
+    c.image_encoder.spatial_softmax_keypoints = 8
+    c.image_encoder.feature_dim = 16
+  else:
+    raise ValueError(f"model_config: unknown size {size!r}; expected 'paper' or 'tiny'")
+  return c
+
+
+def train_config(size: str = "paper") -> ml_collections.ConfigDict:
+  """Every field `python -m vdp_jax.train` reads, with the model of `model_config(size)`.
+
+  Task configs (libero.py, maniskill.py, mjx.py) fill data paths, cameras and bounds, then lock.
+  Optimiser defaults follow Diffusion Policy (AdamW 1e-4, betas (0.95, 0.999), 500 warmup
+  steps, cosine decay, EMA with power 0.75), the recipe the paper's baselines share.
+  """
+  c = ml_collections.ConfigDict()
+  c.model = model_config(size)
+  c.seed = 0
+  c.batch_size = 64  # global, all hosts together
+  c.total_steps = 100_000
+
+  c.data = ml_collections.ConfigDict()
+  c.data.paths = ("",)  # RLDS dataset directories (vdp_jax.data.rlds); a mixture when several
+  c.data.weights = ()  # mixture weights, one per path; empty: equal
+  c.data.cameras = ("",)  # camera names in the Ncam order; must match model.num_cameras
+  c.data.augment = "shift"  # "none" | "shift" (DrQ random shift) | "crop"
+  c.data.shift_pad = 8
+  c.data.crop_scale = 0.9
+  c.data.max_aux_points = 8
+  c.data.num_workers = 4
+  c.data.worker_type = "thread"  # "thread" | "process" (many-core hosts)
+  c.data.prefetch_batches = 2
+  c.data.shuffle_window_episodes = 64
+  c.data.norm_stats_cache = ""  # directory of cached min/max statistics; "" = ~/.cache/vdp_jax
+
+  c.optim = ml_collections.ConfigDict()
+  c.optim.lr = 1e-4  # peak learning rate
+  c.optim.warmup_steps = 500
+  c.optim.end_lr_ratio = 0.0  # cosine decays to lr * end_lr_ratio at total_steps
+  c.optim.b1 = 0.95
+  c.optim.b2 = 0.999
+  c.optim.eps = 1e-8
+  c.optim.weight_decay = 1e-3  # not applied to biases and normalisation scales (ndim < 2)
+  c.optim.grad_clip = 1.0  # global-norm clipping; 0 disables
+
+  c.ema = ml_collections.ConfigDict()
+  # decay_k = min(max_decay, 1 - (1 + k) ** -power): diffusers' EMAModel, used by Diffusion Policy.
+  c.ema.power = 0.75
+  c.ema.max_decay = 0.9999
+
+  c.sharding = ml_collections.ConfigDict()
+  c.sharding.fsdp = False  # shard parameters and optimiser state over the data axis too
+  c.sharding.fsdp_min_size = 2**14  # arrays smaller than this stay replicated under FSDP
+
+  c.checkpoint = ml_collections.ConfigDict()
+  c.checkpoint.every = 1000  # steps between saves (also saved at the end and on SIGTERM)
+  c.checkpoint.keep = 3  # most recent checkpoints kept
+  c.checkpoint.keep_best = 1  # best checkpoints kept in addition, by best_metric
+  c.checkpoint.best_metric = "train/loss"  # or "eval/<task>/success_rate" when evaluating
+  c.checkpoint.best_mode = "min"  # "min" | "max"
+  c.checkpoint.async_save = True
+
+  c.eval = ml_collections.ConfigDict()
+  c.eval.every = 0  # steps between MJX closed-loop evaluations; 0 disables
+  c.eval.task = ""  # vdp_jax.envs task name
+  c.eval.episodes = 16  # parallel environments (one batch)
+  c.eval.replan_every = 8  # actions executed from each predicted chunk
+  c.eval.num_inference_steps = 10  # DDIM steps used in evaluation (training-time speed)
+  c.eval.sampler = "ddim"
+  c.eval.videos = 2  # rollouts written as GIF per evaluation
+  c.eval.seed = 0
+
+  c.log_every = 50
+  c.progress = True  # tqdm bar with ETA on process 0
+  c.distributed = False  # jax.distributed.initialize() (SLURM / TPU VM / env-configured)
+  c.transfer_guard = "disallow"  # jax_transfer_guard around the train step: no hidden copies
+  return c
+
+
+def parse_variant(arg: str | None, known: set[str]) -> tuple[str, set[str]]:
+  """'spatial,runlocal' -> ('spatial', {'runlocal'}); the name comes first, flags after.
+
+  Flags: `tiny` (CPU-sized model, same code paths) and `runlocal` (tiny model plus a short run
+  with small batches, for a smoke test). Unknown names or flags raise ValueError naming them.
+  """
+  parts = [p.strip() for p in (arg or "").split(",") if p.strip()]
+  if not parts:
+    raise ValueError(f"config variant: expected one of {sorted(known)} (optionally ',tiny' or ',runlocal')")
+  name, flags = parts[0], set(parts[1:])
+  if name not in known:
+    raise ValueError(f"config variant {name!r}: expected one of {sorted(known)}")
+  unknown = flags - {"tiny", "runlocal"}
+  if unknown:
+    raise ValueError(f"config variant {arg!r}: unknown flags {sorted(unknown)}; expected 'tiny', 'runlocal'")
+  if "runlocal" in flags:
+    flags.add("tiny")
+  return name, flags
+
+
+def apply_runlocal(c: ml_collections.ConfigDict) -> None:
+  """Shrinks a run to a CPU smoke test: few steps, small batches, frequent logs and saves."""
+  c.batch_size = 4
+  c.total_steps = 20
+  c.log_every = 5
+  c.optim.warmup_steps = 5
+  c.checkpoint.every = 10
+  c.data.num_workers = 0
+  c.data.shuffle_window_episodes = 8
+  c.eval.episodes = 4
+  c.eval.num_inference_steps = 4

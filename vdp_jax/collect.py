@@ -16,14 +16,20 @@ float32 (H, W) camera z in metres as the renderer computes it (0 = no hit), pixe
 
 from __future__ import annotations
 
-import argparse
 import time
+import types
 from typing import Any, Callable, Iterator
 
 import jax
 import numpy as np
+from absl import flags
 
-from vdp_jax import envs
+from vdp_jax import cli
+
+with cli.quiet_missing_warp():  # the first import of mujoco.mjx: see quiet_missing_warp
+  from vdp_jax import envs
+
+PROG = "vdp_jax.collect"
 
 NOOP_EPS = 1e-4
 
@@ -148,21 +154,35 @@ def collect(
   )
 
 
+def define_flags(flag_values: flags.FlagValues) -> flags.FlagValues:
+  """Defines the command line's flags on ``flag_values`` (see ``vdp_jax.cli``)."""
+  fv = dict(flag_values=flag_values)
+  flags.DEFINE_enum("task", "poke_cube", envs.TASKS, "the task whose expert is recorded", **fv)
+  flags.DEFINE_integer("episodes", 50, "successful episodes to write", **fv)
+  flags.DEFINE_string("dst", None, "dataset directory to create", required=True, **fv)
+  flags.DEFINE_string("dataset_name", None, "TFDS name (default: <task>_expert)", **fv)
+  flags.DEFINE_integer("image_size", 96, "square image side (pixels)", **fv)
+  flags.DEFINE_integer("batch_size", 16, "episodes rolled out at once", **fv)
+  flags.DEFINE_integer("seed", 0, "seed of the resets (same seed and batch size: same episodes)", **fv)
+  flags.DEFINE_boolean("depth", False, "also store depth_<cam>", **fv)
+  flags.DEFINE_enum(
+    "wrist_camera", "default", ("default", "on", "off"), "wrist camera (default: the task's)", **fv
+  )
+  flags.DEFINE_boolean("overwrite", False, "replace an existing dst", **fv)
+  return flag_values
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--task", default="poke_cube", choices=envs.TASKS)
-  parser.add_argument("--episodes", type=int, default=50)
-  parser.add_argument("--dst", required=True, help="dataset directory to create")
-  parser.add_argument("--dataset_name", default=None, help="TFDS name (default: <task>_expert)")
-  parser.add_argument("--image_size", type=int, default=96, help="square image side (pixels)")
-  parser.add_argument("--batch_size", type=int, default=16)
-  parser.add_argument("--seed", type=int, default=0)
-  parser.add_argument("--depth", action="store_true", help="also store depth_<cam>")
-  parser.add_argument("--wrist_camera", choices=("default", "on", "off"), default="default")
-  parser.add_argument("--overwrite", action="store_true")
-  args = parser.parse_args(argv)
+  """The command in-process: ``argv`` without the program name (default ``sys.argv[1:]``), parsed
+  into a fresh flag set, so it can run repeatedly in one process; returns ``run``'s result."""
+  return run(cli.parse(define_flags, argv, prog=PROG, doc=__doc__))
+
+
+def run(args: types.SimpleNamespace) -> dict[str, Any]:
+  """Collects and writes as the parsed flags ``args`` say; {"summary": the writer's summary,
+  "seconds"}."""
   if args.episodes < 1:
-    parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    cli.usage_error(PROG, f"--episodes must be >= 1, got {args.episodes}")
   from vdp_jax.data import rlds  # the data writer (TFDS / array_record) only when writing
 
   wrist = {"default": None, "on": True, "off": False}[args.wrist_camera]
@@ -183,4 +203,4 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-  main()
+  cli.run_app(define_flags, run, prog=PROG, doc=__doc__)

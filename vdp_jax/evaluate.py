@@ -33,18 +33,24 @@ spatial tokens look on the scripted expert's states (``vdp_jax.eval.token_focus`
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import json
 import os
 import sys
 import time
+import types
 
 import jax.numpy as jnp
 import numpy as np
+from absl import flags
 
-from vdp_jax import envs
-from vdp_jax.eval import artifacts, rollout
+from vdp_jax import cli
+
+with cli.quiet_missing_warp():  # the first import of mujoco.mjx: see quiet_missing_warp
+  from vdp_jax import envs
+  from vdp_jax.eval import artifacts, rollout
+
+PROG = "vdp_jax.evaluate"
 
 
 def build_policy(spec: str, env: envs.TabletopEnv, config: rollout.EvalConfig, text_dim: int):
@@ -110,7 +116,7 @@ def instruction_embedding(config, env: envs.TabletopEnv, num_episodes: int) -> t
   return rewrites[env.instruction_indices(num_episodes)], told
 
 
-def load_checkpoint_policy(directory: str, args: argparse.Namespace):
+def load_checkpoint_policy(directory: str, args: types.SimpleNamespace):
   """(env, policy with fixed sampler, params, text embedding, EvalConfig, method name, what the
   reports record of the instruction) from a checkpoint dir; the method name is the saved
   config.model.method (``instruction_embedding`` gives the last two of the text)."""
@@ -197,65 +203,79 @@ def run_token_focus(env, policy, params, text, config: rollout.EvalConfig, args,
   return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--checkpoint", default=None, help="<workdir>/checkpoints of a training run")
-  parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
-  parser.add_argument(
-    "--task", default=None, choices=envs.TASKS, help="default: the checkpoint's, else poke_cube"
-  )
-  parser.add_argument(
-    "--policy", default="expert", help="without --checkpoint: expert | random | module:function"
-  )
-  parser.add_argument("--baselines", default="", help="comma list of expert,random run on the same seeds")
-  parser.add_argument("--episodes", type=int, default=16)
-  parser.add_argument("--horizon", type=int, default=16, help="without --checkpoint (else the model's)")
-  parser.add_argument("--execute", type=int, default=None, help="actions run per chunk (default 8 / config)")
-  parser.add_argument("--num_frames", type=int, default=2, help="without --checkpoint (else the model's)")
-  parser.add_argument("--image_size", type=int, default=None, help="default 128 / the checkpoint's")
-  parser.add_argument("--num_inference_steps", type=int, default=None, help="default: config.eval's")
-  parser.add_argument("--sampler", default=None, choices=("ddpm", "ddim"), help="default: config.eval's")
-  parser.add_argument("--episode_length", type=int, default=None, help="control steps (default: the task's)")
-  parser.add_argument("--seed", type=int, default=0)
-  parser.add_argument(
-    "--perturb",
-    default="",
-    help="robustness perturbation, field=value,... of vdp_jax.envs.Perturbation (e.g. "
+def define_flags(flag_values: flags.FlagValues) -> flags.FlagValues:
+  """Defines the command line's flags on ``flag_values`` (see ``vdp_jax.cli``)."""
+  fv = dict(flag_values=flag_values)
+  flags.DEFINE_string("checkpoint", None, "<workdir>/checkpoints of a training run", **fv)
+  flags.DEFINE_integer("step", None, "checkpoint step (default: the latest)", **fv)
+  flags.DEFINE_enum("task", None, envs.TASKS, "default: the checkpoint's, else poke_cube", **fv)
+  flags.DEFINE_string("policy", "expert", "without --checkpoint: expert | random | module:function", **fv)
+  flags.DEFINE_string("baselines", "", "comma list of expert,random run on the same seeds", **fv)
+  flags.DEFINE_integer("episodes", 16, "episodes per policy", **fv)
+  flags.DEFINE_integer("horizon", 16, "without --checkpoint (else the model's)", **fv)
+  flags.DEFINE_integer("execute", None, "actions run per chunk (default 8 / config)", **fv)
+  flags.DEFINE_integer("num_frames", 2, "without --checkpoint (else the model's)", **fv)
+  flags.DEFINE_integer("image_size", None, "default 128 / the checkpoint's", **fv)
+  flags.DEFINE_integer("num_inference_steps", None, "default: config.eval's", **fv)
+  flags.DEFINE_enum("sampler", None, ("ddpm", "ddim"), "default: config.eval's", **fv)
+  flags.DEFINE_integer("episode_length", None, "control steps (default: the task's)", **fv)
+  flags.DEFINE_integer("seed", 0, "seed of the episodes' resets", **fv)
+  flags.DEFINE_string(
+    "perturb",
+    "",
+    "robustness perturbation, field=value,... of vdp_jax.envs.Perturbation (e.g. "
     "camera_rot=0.087,camera_pos=0.02; stale_calibration=true); default: the nominal task",
+    **fv,
   )
-  parser.add_argument(
-    "--name",
-    default=None,
-    help="the checkpoint policy's name in reports and file names (default: its config.model.method)",
+  flags.DEFINE_string(
+    "name",
+    None,
+    "the checkpoint policy's name in reports and file names (default: its config.model.method)",
+    **fv,
   )
-  parser.add_argument("--out", default=None, help="directory for reports, GIFs and the plot")
-  parser.add_argument(
-    "--token_focus",
-    action="store_true",
-    help="instead of rollouts: token-weight mass near the task's objects on expert states "
+  flags.DEFINE_string("out", None, "directory for reports, GIFs and the plot", **fv)
+  flags.DEFINE_boolean(
+    "token_focus",
+    False,
+    "instead of rollouts: token-weight mass near the task's objects on expert states "
     "(vdp_jax.eval.token_focus; needs --checkpoint of a VolumeDP policy)",
+    **fv,
   )
-  parser.add_argument("--focus_radius", type=float, default=0.08, help="--token_focus ball radius, metres")
-  parser.add_argument(
-    "--require_better_than", default=None, help="exit 1 unless the policy beats this baseline's success rate"
+  flags.DEFINE_float("focus_radius", 0.08, "--token_focus ball radius, metres", **fv)
+  flags.DEFINE_string(
+    "require_better_than", None, "exit 1 unless the policy beats this baseline's success rate", **fv
   )
-  args = parser.parse_args(argv)
+  return flag_values
+
+
+def main(argv: list[str] | None = None) -> int:
+  """The command in-process: ``argv`` without the program name (default ``sys.argv[1:]``), parsed
+  into a fresh flag set, so it can run repeatedly in one process; returns the exit status."""
+  return run(cli.parse(define_flags, argv, prog=PROG, doc=__doc__))
+
+
+def run(args: types.SimpleNamespace) -> int:
+  """Evaluates as the parsed flags ``args`` say; returns the exit status (a bad combination of
+  flags exits 2 through ``cli.usage_error``)."""
   try:
     args.perturbation = envs.Perturbation.parse(args.perturb)
   except ValueError as err:
-    parser.error(f"--perturb: {err}")
+    cli.usage_error(PROG, f"--perturb: {err}")
   baselines = [b for b in args.baselines.split(",") if b]
   for b in baselines + ([args.require_better_than] if args.require_better_than else []):
     if b not in ("expert", "random"):
-      raise SystemExit(f"--baselines / --require_better_than: expected expert or random, got {b!r}")
+      cli.usage_error(PROG, f"--baselines / --require_better_than: expected expert or random, got {b!r}")
   if args.token_focus and not args.checkpoint:
-    parser.error("--token_focus measures a trained policy's token weights: pass --checkpoint")
+    cli.usage_error(PROG, "--token_focus measures a trained policy's token weights: pass --checkpoint")
   if args.name and not args.checkpoint:
-    parser.error("--name names a --checkpoint policy; without --checkpoint the name comes from --policy")
+    cli.usage_error(
+      PROG, "--name names a --checkpoint policy; without --checkpoint the name comes from --policy"
+    )
   if args.perturbation.paraphrase and (args.token_focus or not args.checkpoint):
-    parser.error(
+    cli.usage_error(
+      PROG,
       "--perturb paraphrase=true changes only what a trained policy is told: it needs --checkpoint "
-      "(whose training data fixes the text encoder) and no --token_focus"
+      "(whose training data fixes the text encoder) and no --token_focus",
     )
   if args.require_better_than and args.require_better_than not in baselines:
     baselines.append(args.require_better_than)
@@ -331,4 +351,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  cli.run_app(define_flags, run, prog=PROG, doc=__doc__)

@@ -477,35 +477,45 @@ def train(
 
 
 # ----------------------------------------------------------------------------- CLI
-def _define_flags():
+def _define_flags(flag_values=None):
+  """Defines the command line's flags on ``flag_values`` (default absl's FLAGS)."""
   from absl import flags  # pylint: disable=import-outside-toplevel
   from ml_collections import config_flags  # pylint: disable=import-outside-toplevel
 
+  flag_values = flags.FLAGS if flag_values is None else flag_values
   config_flags.DEFINE_config_file(
-    "config", None, "Config file and variant, e.g. configs/libero.py:spatial", lock_config=True
+    "config",
+    None,
+    "Config file and variant, e.g. configs/libero.py:spatial",
+    flag_values=flag_values,
+    lock_config=True,
   )
-  flags.DEFINE_string("workdir", None, "Run directory (checkpoints, logs); resumed if it holds a checkpoint")
-  flags.DEFINE_integer("stop_at_step", None, "Stop (and checkpoint) at this step; default config.total_steps")
-  flags.mark_flags_as_required(["config", "workdir"])
-  return flags.FLAGS
+  flags.DEFINE_string(
+    "workdir",
+    None,
+    "Run directory (checkpoints, logs); resumed if it holds a checkpoint",
+    flag_values=flag_values,
+  )
+  flags.DEFINE_integer(
+    "stop_at_step",
+    None,
+    "Stop (and checkpoint) at this step; default config.total_steps",
+    flag_values=flag_values,
+  )
+  flags.mark_flags_as_required(["config", "workdir"], flag_values=flag_values)
+  return flag_values
 
 
 def parse_flags_or_exit(argv: list[str]) -> list[str]:
-  """Parses the command line; a bad `--config.*` override exits (status 2) naming the key,
-  before anything is loaded or created. Returns the remaining (positional) arguments."""
-  import sys  # pylint: disable=import-outside-toplevel
-
+  """Parses the command line into absl's FLAGS; a bad `--config.*` override exits (status 2)
+  naming the key, before anything is loaded or created, and ``--help`` lists the flags. Returns
+  the remaining (positional) arguments."""
   from absl import flags  # pylint: disable=import-outside-toplevel
 
-  try:
-    return flags.FLAGS(argv)
-  except (AttributeError, KeyError, TypeError, ValueError, flags.Error) as err:
-    message = str(err)
-    if isinstance(err, (AttributeError, KeyError)) and len(message) > 1 and message[0] == message[-1] == "'":
-      message = "unknown config field " + message[1:-1]  # ConfigDict's repr-quoted "did you mean" text
-    message = message.replace("\\n", " ").replace("\n", " ").replace("\\'", "'")
-    print(f"vdp_jax.train: bad command line: {message}", file=sys.stderr)
-    sys.exit(2)
+  from vdp_jax import cli  # pylint: disable=import-outside-toplevel
+
+  rest = cli.parse_or_exit(flags.FLAGS, argv, prog="vdp_jax.train", doc=__doc__, define=_define_flags)
+  return [argv[0], *rest]
 
 
 def main(argv) -> None:
@@ -530,6 +540,11 @@ def main(argv) -> None:
   # Our progress and warnings at INFO; orbax's per-save INFO chatter would bury the progress bar.
   absl_logging.set_verbosity(absl_logging.WARNING)
   logging.getLogger("vdp_jax").setLevel(logging.INFO)
+  if config.eval.every:  # the MJX evaluator's first import of mujoco.mjx, without its missing-Warp notice
+    from vdp_jax import cli  # pylint: disable=import-outside-toplevel
+
+    with cli.quiet_missing_warp():
+      from vdp_jax import envs  # noqa: F401  # pylint: disable=import-outside-toplevel,unused-import
   result = train(config, flags_.workdir, stop_at_step=flags_.stop_at_step)
   if jax.process_index() == 0:
     print(json.dumps({"step": result["step"], "stopped": result["stopped"], **result["metrics"]}))

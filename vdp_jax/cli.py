@@ -129,12 +129,18 @@ def run_app(
 ) -> NoReturn:
   """``python -m`` entry: defines the flags on absl's FLAGS (where absl's own, ``--verbosity`` or
   ``--flagfile``, also parse), parses ``sys.argv`` once and runs ``run(args)`` under
-  ``absl.app.run``. ``run``'s result is the exit status when it is an int, else 0."""
+  ``absl.app.run``, logging at WARNING unless ``--verbosity`` says otherwise. ``run``'s result is
+  the exit status when it is an int, else 0."""
   from absl import app  # pylint: disable=import-outside-toplevel
+  from absl import logging as absl_logging  # pylint: disable=import-outside-toplevel
 
   args = parse(define, sys.argv[1:], prog=prog, doc=doc, positionals=positionals, flag_values=flags.FLAGS)
 
   def main(_):
+    if not flags.FLAGS["verbosity"].present:
+      # Warnings and errors only, as without absl's log handler: INFO from libraries (orbax, MJX's
+      # device notice) would bury the command's own output; --verbosity=0 brings it back.
+      absl_logging.set_verbosity(absl_logging.WARNING)
     status = run(args)
     return status if isinstance(status, int) else 0
 

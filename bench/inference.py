@@ -60,7 +60,7 @@ def _first_call_s(fn) -> float:
 def init_params(policy: Policy):
   """``policy.init`` compiled at XLA backend optimisation level 0: it runs once and is not timed,
   and its ~700 small initialiser fusions otherwise take longer to compile than the sampling
-  program itself (tiny config on the shared 2-core CPU: 25 s, against 6-11 s at level 0). An
+  program itself (on CPU, two to four times as long at the default level as at level 0). An
   'rbg' key draws each parameter with one RngBitGenerator op instead of a threefry expansion."""
   key = jax.random.key(0, impl="rbg")
   compiled = jax.jit(policy.init).lower(key).compile({"xla_backend_optimization_level": 0})

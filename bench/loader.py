@@ -8,7 +8,7 @@ again and again as in a real suite), then times the loader for several worker co
     python bench/loader.py --workers 0,2,4,8,16 --batches 40
     python bench/loader.py --memory_batches 10000  # RSS over the run (flat = no leak)
 
-Issue 3 target: >= 1,500 samples/s on a 16-core host, and faster than the train step.
+Target: >= 1,500 samples/s on a 16-core host, faster than the train step consumes them (BENCHMARKS.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Bilinear sampling and deformable attention at the paper's sizes: time, bytes moved, GB/s (issue 7).
+"""Bilinear sampling and deformable attention at the paper's sizes: time, bytes moved, GB/s.
 
     python bench/sampling.py --sizes=paper --dtype=float32 --out=bench/results/sampling_float32.json
     python bench/sampling.py --sizes=paper --dtype=bfloat16 --out=bench/results/sampling_bfloat16.json

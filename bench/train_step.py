@@ -87,7 +87,7 @@ def bench_one(size, batch, dtype, cameras, iters, peak_tflops, overrides=(), pro
   step = jax.jit(step, donate_argnums=(0, 1))
   lowered = step.lower(params, opt_state, data, jax.random.key(1))
   # FLOPs from the lowered (pre-backend) HLO: on GPU the compiled program's cost analysis leaves
-  # out convolutions that became cuDNN custom calls (seen on H100: 10 of ~215 GFLOP/sample).
+  # out convolutions that became cuDNN custom calls (most of the model's FLOPs are in them).
   cost = lowered.cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   flops = float(cost.get("flops", float("nan"))) if cost else float("nan")

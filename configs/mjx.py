@@ -60,8 +60,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.model.decoder.depth = 4
     c.model.diffusion.num_train_steps = 100
     c.batch_size = 16
-    # Measured on poke_cube with 200 demos (2-core CPU, 3.2 steps/s): lr 3e-4 for 2000 steps gave
-    # 2/32 successes against random's 0/32; lr 1e-3 for 3000 steps gave 5/32 and 7/64.
+    # lr 1e-3 for 3000 steps: at this model size lr 3e-4 for 2000 steps stays close to the random
+    # policy on poke_cube (RESULTS.md, "The embedded default").
     c.total_steps = 3000
     c.optim.lr = 1e-3
     c.optim.warmup_steps = 200

@@ -7,8 +7,8 @@ bash launch/install.sh "text,data,sim,dev"
 export JAX_PLATFORMS=cpu
 set +e
 # Two workers, one test file each at a time: the suite is nearly all single-threaded XLA compiles,
-# so two processes use a 2-core CI machine about twice as well (24.5 -> 13 min here); by file, so
-# a module's compiled fixtures are built once. VDP_TEST_WORKERS=0 runs in this one process.
+# so two processes use a 2-core machine about twice as well (README has the measured time); by
+# file, so a module's compiled fixtures are built once. VDP_TEST_WORKERS=0 runs in this one process.
 # --durations: the 25 slowest tests (setup, call and teardown each) end every log, so a slower
 # suite shows where the time went without a second run.
 .venv/bin/python -m pytest -q -n "${VDP_TEST_WORKERS:-2}" --dist loadfile --durations=25 "$@"

@@ -1,4 +1,4 @@
-"""Baselines as configurations (issue 6): make_policy, Diffusion Policy's U-Net-1D and spatial
+"""Baselines as configurations: make_policy, Diffusion Policy's U-Net-1D and spatial
 softmax, and every method through the policy core's interface (loss, gradients, sampling)."""
 
 import jax

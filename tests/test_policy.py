@@ -83,7 +83,7 @@ def test_constant_action_dimensions_come_out_constant():
 
 
 def test_tiny_model_overfits_one_batch(tiny):
-  """The diffusion loss on one fixed batch falls by >= 90% in 300 steps (issue 2's 'must show').
+  """The diffusion loss on one fixed batch falls by >= 90% in 300 steps: the model can fit data at all.
 
   The fixed batch is 4 observations/action chunks, each with 8 fixed (noise, diffusion step)
   draws: with fresh noise every step, epsilon prediction at small k needs x0 to ~1e-2, which

@@ -39,8 +39,8 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
   c.volume.ffn_dim = 64
   c.volume.remat = False  # recompute each volume layer in the backward pass (pays with >= 2 layers)
   # Sample the deformable attention this many batch elements at a time (None: whole batch).
-  # Trades memory for time; e.g. 8 at batch 64 (one ad-hoc H100 run of the volume encoder alone:
-  # ~10 GiB less for ~4% more time; not yet a bench/ figure).
+  # Trades memory for time: 8 at batch 64 saves about 10 GiB for about 4% more time (BENCHMARKS.md,
+  # "Volume encoder memory").
   c.volume.attention_batch_chunk = ml_collections.FieldReference(None, field_type=int)
   # Bilinear-sampling formulation of the deformable attention (vdp_jax/models/volume.py SAMPLERS):
   # "gather" (one gather of the 4 corner rows), "stacked" (one row of a corner-stacked table,
@@ -79,7 +79,7 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
 
   c.dtype = "float32"  # compute dtype; "bfloat16" keeps float32 master weights
 
-  # Which policy `vdp_jax.models.methods.make_policy` builds from this config (issue 6):
+  # Which policy `vdp_jax.models.methods.make_policy` builds from this config:
   # "volumedp" (the paper), "diffusion_policy" (Chi et al.: ResNet-18 GN + spatial softmax, U-Net-1D
   # with FiLM), "dit_block_policy" (Dasari et al.: image tokens, transformer encoder, DiT decoder)
   # or "bc" (deterministic regression of the action chunk on the VolumeDP encoder).

@@ -1,4 +1,4 @@
-"""Device mesh and shardings for data-parallel (optionally FSDP) training (DESIGN.md "Compute").
+"""Device mesh and shardings for data-parallel (optionally FSDP) training (docs/design.md, "Compute").
 
 One mesh over every device of every host with a single `data` axis. The batch is split along
 its leading axis over `data`; parameters and optimiser state are replicated (plain data

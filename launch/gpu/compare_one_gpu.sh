@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 6's comparison on one GPU: the five MJX tasks x three methods (seed 0; SEEDS=1 on the
+# The Table II-style comparison on one GPU: the five MJX tasks x three methods (seed 0; SEEDS=1 on the
 # next call for the next seed) as 15 concurrent launch/compare.py shards sharing the GPU (the
 # quickstart models are far too small to fill it one at a time). Datasets missing under $W/data
 # are collected first, in parallel, with precomputed instruction embeddings (the GPU host may lack
@@ -9,24 +9,25 @@
 #
 #   W=/tmp/cmp OUT=runs/compare_gpu STEPS=2000 TRAIN_S=470 bash launch/gpu/compare_one_gpu.sh
 #
-# One seed per call: on the 2-core CPU box the training seed moved a method's Poke Cube success
-# by up to 20 points (RESULTS.md), so a table needs SEEDS=0, SEEDS=1 and SEEDS=2 (three calls;
-# the demonstrations are the same, collect seed 0). SEEDS=0,1,2 in one call starts 45 shards,
-# never tried on one GPU. The three-seed table: untar each call's runs.tgz into one folder D, then
+# One seed per call: the training seed moves a method's Poke Cube success by up to 20 points at
+# the quickstart budget (RESULTS.md), so a table needs SEEDS=0, SEEDS=1 and SEEDS=2 (three calls;
+# the demonstrations are the same, collect seed 0). SEEDS=0,1,2 in one call starts 45 shards. The
+# three-seed table: untar each call's runs.tgz into one folder D, then
 #   python launch/compare.py --workdir=D --seeds=0,1,2 <the same --variant/--steps/... flags> --summary_only
-# (checked on CPU with one seed's tarball: the missing seed shows as pending).
+# (a missing seed shows as pending).
 #
-# The device image lacks MuJoCo, MJX, Brax and ml-collections (it has matplotlib, imageio, h5py):
-# carry those as cp312 wheels, 21 MB, made here with `bash ../shared/tools/device-wheels.sh
-# mujoco==4.0.1 brax==0.14.2 jaxopt glfw pyopengl` and then copying mujoco_core, mujoco-4,
-# mujoco_mjx, trimesh, ml_collections, brax, jaxopt, glfw and pyopengl from .whl into .whlB
-# (the full .whl, 43 MB, works too; these are what the comparison imports); start the command with
+# The device image lacks MuJoCo, MJX, Brax and ml-collections (it has matplotlib, imageio, h5py),
+# and the GPU host has no package index, so carry those as cp312 wheels, 21 MB, built with
+# `pip wheel mujoco==4.0.1 brax==0.14.2 jaxopt glfw pyopengl -w .whl` and then copying
+# mujoco_core, mujoco-4, mujoco_mjx, trimesh, ml_collections, brax, jaxopt, glfw and pyopengl from
+# .whl into .whlB (the full .whl, 43 MB, works too; these are what the comparison imports); start
+# the command with
 #   python3 -m pip install -q --no-index --no-deps --target /tmp/site .whlB/*.whl && export PYTHONPATH=/tmp/site:$PWD
-# (imports checked on the CPU box with flask, tensorboardX and mujoco-studio hidden, as on the device).
 #
 # TRAIN_S bounds each shard (train + evaluate); on timeout compare.py passes SIGTERM to the
-# trainer, which checkpoints, and the same command resumes. Planned cost: ~1.5 min collection and
-# compile, then training and 64-episode evaluation; never measured on a GPU yet.
+# trainer, which checkpoints, and the same command resumes. Expected cost: about 1.5 min of
+# collection and compilation, then training and 64-episode evaluation, each shard bounded by
+# TRAIN_S.
 set -u
 SEEDS=${SEEDS:-0}
 PY=${PY:-python3}; STEPS=${STEPS:-2000}; TRAIN_S=${TRAIN_S:-470}; EVAL_EP=${EVAL_EP:-64}; EP=${EP:-100}

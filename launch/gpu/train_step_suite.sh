@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Issue 7's GPU figures in one go, baseline beside every change (one H100/H200, an estimated 7.5 minutes):
+# The GPU train-step, sampling and latency figures in one go, baseline beside every change (one
+# H100 or H200, about 7.5 minutes):
 # bf16 batch-64 train step of the paper configuration with the gather sampler (baseline), the
 # fused sampler (+ a profile whose compiled HLO bench/hlo_traffic.py splits into bytes per kernel),
 # the fused sampler + a 1^3 logit head; deformable attention at the attention level against four

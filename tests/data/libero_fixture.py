@@ -13,7 +13,7 @@ import numpy as np
 
 from vdp_jax import geometry
 
-# Documented LIBERO facts (the issue): agentview fovy 45, orientation quat, per-scene position;
+# LIBERO's documented camera facts: agentview fovy 45, orientation quat, per-scene position;
 # eye-in-hand fovy 75 at eef x offset.
 AGENTVIEW_QUAT = (0.638, 0.3048, 0.3048, 0.638)
 SCENE_POS = {

@@ -15,7 +15,7 @@ each of the env's ``focus_point_names`` (the TCP, the objects, the targets):
 token spreads over: 1 for a one-hot token, X*Y*Z for a uniform one. The auxiliary supervision
 (``tokens.aux_bce_loss``) marks the TCP and the gripper-change points only, so on tasks whose
 tool never changes grip (Poke Cube, Hook Cube) nothing tells the tokens where the objects are;
-this measures whether they find them anyway (RESULTS.md: at the quickstart budget they do not).
+this measures whether they find them anyway (RESULTS.md, "Where the tokens look").
 
     python -m vdp_jax.evaluate --checkpoint=runs/x/checkpoints --token_focus --episodes=16
 """

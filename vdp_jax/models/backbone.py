@@ -1,5 +1,5 @@
 """Shared image backbone: ResNet-18 with GroupNorm, channel-last features (paper Sec. III-A,
-"Image Encoding"; DESIGN.md model item 1).
+"Image Encoding"; docs/design.md, "Model" item 1).
 
 A single backbone encodes every image (all cameras and all T + 1 frames) into
 F_2d in R^{h x w x C}, C = 32 in the paper. The trunk is torchvision's ResNet-18 (7x7/2 stem

@@ -173,7 +173,8 @@ class SpatialTokenLearner(nn.Module):
     # below bf16's resolution near the typical max. Token-major (B, N, V): on GPUs XLA runs
     # the 3D convolution in cuDNN's channel-major layout, so this view of its output is free,
     # the softmax reduces over the contiguous axis, and the returned weights need no
-    # transpose (a voxel-major (B, V, N) softmax cost ~15 GB of transposes per H100 step).
+    # transpose (a voxel-major (B, V, N) softmax needs ~15 GB of transposes per paper-size step;
+    # BENCHMARKS.md, "Where the train step's bytes go").
     logits = jnp.transpose(logits.reshape(b, num_voxels, self.num_tokens), (0, 2, 1))
     weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)  # (B, N, V)
     pooled = jnp.einsum(

@@ -50,18 +50,10 @@ the backward pass needs the cotangent of the corners again. Everything else is s
 FFN hidden (B, N, 4C) 2.1 GB, residual stream (B, N, C) 0.5 GB, offsets + weights
 (B, N, 3 * heads * points) 0.8 GB, the value map (B, V, h, w, C) 16.8 MB.
 
-Measured (jitted forward + backward of the 1-layer encoder wrt parameters and features,
-``memory_analysis`` temporaries and wall time, one H100, jax 0.11.2):
-  float32, unchunked:                     fwd  6.9 GiB 14.6 ms;  fwd+bwd 18.6 GiB 82 ms
-  float32, attention_batch_chunk = 8:     fwd  2.4 GiB 14.9 ms;  fwd+bwd  8.8 GiB 86 ms
-  bfloat16 dtype, attention_batch_chunk = 8:  fwd 1.8 GiB 12.5 ms; fwd+bwd 6.8 GiB 75 ms
-  2 layers float32: fwd+bwd 36.6 GiB 164 ms; with remat=True 21.6 GiB 197 ms
-(XLA:CPU fuses less: 63.7 GiB unchunked vs 15.1 GiB chunked for the 1-layer fwd+bwd.)
-So the GPU fuses the gather into its consumers and the sample tensors never exist in
-full; ``attention_batch_chunk`` trades ~4 % time for ~10 GiB at batch 64, and
-``remat=True`` pays off only for num_layers > 1 (with one layer it measured +2.5 GiB,
-+20 % time). The sampling itself always runs on float32 value maps (see
-``_deformable_attention_core``).
+On a GPU XLA fuses the gather into its consumers, so the sample tensors never exist in full;
+``attention_batch_chunk`` trades a little time for memory and ``remat=True`` pays off only with
+num_layers > 1 (figures: BENCHMARKS.md, "Volume encoder memory"). The sampling itself always runs
+on float32 value maps (see ``_deformable_attention_core``).
 
 The GT-depth ablation of Table IV (e) uses the same grid: ``unproject_depth`` lifts depth
 maps to world points and ``voxel_point_counts`` counts them per voxel.
@@ -239,8 +231,9 @@ def _deformable_attention_core(value, reference_uv, valid, offsets, attention_we
     return out, count > 0
   # One map per (batch, view, head): a free reshape after moving heads before (h, w).
   # The value maps are tiny next to the samples, so the transpose and the float32 cast
-  # cost nothing; sampling float32 maps keeps the backward scatter-add in float32, which
-  # on an H100 ran 10x faster than a bfloat16 scatter-add at paper size.
+  # cost nothing; sampling float32 maps keeps the backward scatter-add in float32, which is
+  # exact enough over thousands of samples per pixel and, on GPUs, much faster than a bfloat16
+  # one (BENCHMARKS.md, "Volume encoder memory").
   maps = jnp.transpose(value, (0, 1, 4, 2, 3, 5)).reshape(b * v * heads, fh, fw, head_dim)
   maps = maps.astype(jnp.promote_types(maps.dtype, jnp.float32))
   ref = reference_uv.astype(jnp.float32)[:, :, None, :, None, :]  # (B, V, 1, N, 1, 2)

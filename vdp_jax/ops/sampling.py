@@ -22,7 +22,7 @@ its cotangent again in the backward pass), while the masks are a few elementwise
 the backward of the gather wrt features is a scatter-add, the one wrt uv flows through the
 bilinear weights.
 
-Alternative (issue 7, not the default; bench/sampling.py times it beside this one):
+Alternative (not the default; bench/sampling.py times it beside this one):
 ``bilinear_sample_batched_stacked`` gathers one contiguous 4C row per sample, addressed by
 one index instead of a (..., 4) index array, from a corner-stacked (B, H + 1, W + 1, 4C)
 copy of the map (it pays the padding the default avoids, 4x the map per call: tens of MB at
@@ -163,9 +163,9 @@ def bilinear_sample_batched(features: jax.Array, uv: jax.Array) -> jax.Array:
 
 # --------------------------------------------------------------------------- corner-stacked variant
 #
-# Not the default (volume.py uses ``bilinear_sample_batched``): an alternative formulation for
-# issue 7 that bench/sampling.py times beside it; which one volume.py uses is decided on GPU
-# numbers.
+# Not the default (volume.py uses ``bilinear_sample_batched``): an alternative formulation that
+# bench/sampling.py times beside it; the default stays until a GPU timing favours another
+# (BENCHMARKS.md).
 
 
 def corner_stacked_table(features: jax.Array) -> jax.Array:
@@ -272,7 +272,7 @@ def _stacked_sample_bwd(residuals, grad_out):
   g = grad_out.astype(acc_dtype)
   # Feature gradient: ONE scatter-add of a contiguous 4C row per sample, always in (at
   # least) float32; a bfloat16 scatter-add is both inexact over thousands of samples per
-  # pixel and, on the H100, ~10x slower (session note on issue 2).
+  # pixel and about 10x slower on an H100 (BENCHMARKS.md, "Volume encoder memory").
   rows = (weights.astype(acc_dtype)[..., :, None] * g[..., None, :]).reshape(cell.shape + (4 * channels,))
   cells = (height + 1) * (width + 1)
   offsets = (jnp.arange(batch, dtype=jnp.int32) * cells).reshape((batch,) + (1,) * (cell.ndim - 1))
@@ -349,11 +349,11 @@ def bilinear_sample_batched_stacked(
 # query and head, never the samples themselves. Autodiff of "sample, then weight and reduce"
 # keeps sample-sized intermediates (corner indices, weights, masks, samples and their
 # cotangents: (B * V * heads, N, P, 4) arrays of 2.1 GB each at paper size, ~65 GB of traffic per
-# training step in the H100 HLO; bench/hlo_traffic.py). The function below states the whole reduction as one op
-# with a hand-written VJP, laid out so that the reduced axes (views, points, corners) sit
-# next to each other: XLA can then fuse index math, gather and reduction into one pass whose
-# only large traffic is the (B, N, heads, ...) inputs and outputs, and the backward pass is
-# one scatter-add (updates computed inside its fusion) plus one gather-reduce.
+# training step; BENCHMARKS.md, "Where the train step's bytes go"). The function below states the
+# whole reduction as one op with a hand-written VJP, laid out so that the reduced axes (views,
+# points, corners) sit next to each other: XLA can then fuse index math, gather and reduction
+# into one pass whose only large traffic is the (B, N, heads, ...) inputs and outputs, and the
+# backward pass is one scatter-add (updates computed inside its fusion) plus one gather-reduce.
 
 
 def _deformable_geometry(reference_uv, offsets, height, width):

@@ -318,3 +318,75 @@ def test_resize_and_crop_work_on_jax_arrays_under_jit():
   assert isinstance(out, jax.Array) and out.dtype == jnp.float32 and out.shape == (2, 3, 3)
   expected = np.array([[250.0, 0.0, 140.0], [0.0, 240.0, 110.0], [0.0, 0.0, 1.0]])
   np.testing.assert_allclose(np.asarray(out), np.broadcast_to(expected, (2, 3, 3)))
+
+
+# --------------------------------------------------------------------------- MuJoCo cameras
+
+
+def test_fovy_intrinsics_hand_computed():
+  # fovy 90 deg: tan(45 deg) = 1, so f = H / 2; principal point at the image centre (W / 2, H / 2).
+  np.testing.assert_allclose(
+    geometry.fovy_intrinsics(90.0, (4, 6)), [[2.0, 0.0, 3.0], [0.0, 2.0, 2.0], [0.0, 0.0, 1.0]], atol=1e-12
+  )
+  # fovy 60 deg on 480 rows: f = 240 / tan(30 deg) = 240 sqrt(3), the same on both axes.
+  K = geometry.fovy_intrinsics(60.0, (480, 640))
+  assert K.dtype == np.float64
+  np.testing.assert_allclose(K, [[240 * 3**0.5, 0, 320], [0, 240 * 3**0.5, 240], [0, 0, 1]], rtol=1e-12)
+
+
+@pytest.mark.parametrize("fovy, image_hw", [(0.0, (4, 4)), (180.0, (4, 4)), (45.0, (0, 4))])
+def test_fovy_intrinsics_rejects_bad_input(fovy, image_hw):
+  with pytest.raises(ValueError, match="fovy_degrees|image_hw"):
+    geometry.fovy_intrinsics(fovy, image_hw)
+
+
+def test_mujoco_axes_flip_is_y_and_z():
+  np.testing.assert_array_equal(geometry.MUJOCO_TO_OPENCV, np.diag([1.0, -1.0, -1.0]))
+
+
+def test_mujoco_camera_extrinsics_identity_pose():
+  # A MuJoCo camera with the identity rotation at p = (1, 2, 3) looks down the world -z with +y up:
+  # OpenCV rotation diag(1, -1, -1), translation -diag(1, -1, -1) p = (-1, 2, 3).
+  E = geometry.mujoco_camera_extrinsics(np.array([1.0, 2.0, 3.0]), np.eye(3))
+  expected = np.array([[1, 0, 0, -1], [0, -1, 0, 2], [0, 0, -1, 3], [0, 0, 0, 1]], np.float64)
+  np.testing.assert_array_equal(E, expected)
+  # 3 m straight ahead (below the camera), then 1 m world +x (image right), 1 m world +y (image up).
+  for world, camera in (((1, 2, 0), (0, 0, 3)), ((2, 2, 0), (1, 0, 3)), ((1, 3, 0), (0, -1, 3))):
+    np.testing.assert_allclose(E[:3, :3] @ np.asarray(world, np.float64) + E[:3, 3], camera, atol=1e-12)
+
+
+def test_mujoco_camera_extrinsics_looking_along_world_y():
+  # Rotation by +90 deg about x: camera axes x = (1, 0, 0), y (up) = (0, 0, 1), and -z (view) = (0, 1, 0).
+  rotation = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+  E = geometry.mujoco_camera_extrinsics(np.zeros(3), rotation)
+  geometry.check_camera(K_HAND, E)
+  # OpenCV rows: x right = world +x, y down = world -z, z forward = world +y.
+  np.testing.assert_allclose(E[:3, :3], [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
+  uv, depth, valid = project(np.array([[0.0, 5.0, 0.0], [0.0, 5.0, 1.0]]), K_HAND, E, image_hw=IMAGE_HW)
+  # Straight ahead lands on the principal point; 1 m above it, fy / 5 = 96 rows higher.
+  np.testing.assert_allclose(np.asarray(uv), [[320.0, 240.0], [320.0, 144.0]], atol=1e-3)
+  np.testing.assert_allclose(np.asarray(depth), [5.0, 5.0], atol=1e-6)
+  assert np.all(np.asarray(valid))
+
+
+def test_mujoco_camera_extrinsics_jax_batched_matches_numpy():
+  rotations = np.stack([_rotation([0.3, -1.0, 0.5], 0.4), _rotation([1.0, 0.2, 0.0], -2.1)])
+  positions = np.array([[0.1, -0.2, 1.5], [0.7, 0.0, 0.4]])
+  reference = np.stack([geometry.mujoco_camera_extrinsics(p, r) for p, r in zip(positions, rotations)])
+  # Inverse of the camera -> world pose with the columns of y and z negated, in float64.
+  pose = np.tile(np.eye(4), (2, 1, 1))
+  pose[:, :3, :3] = rotations @ np.diag([1.0, -1.0, -1.0])
+  pose[:, :3, 3] = positions
+  np.testing.assert_allclose(reference, np.linalg.inv(pose), atol=1e-12)
+  jitted = jax.jit(geometry.mujoco_camera_extrinsics)(
+    jnp.asarray(positions, jnp.float32), jnp.asarray(rotations, jnp.float32)
+  )
+  assert isinstance(jitted, jax.Array) and jitted.shape == (2, 4, 4) and jitted.dtype == jnp.float32
+  np.testing.assert_allclose(np.asarray(jitted), reference, atol=1e-6)
+
+
+def test_mujoco_camera_extrinsics_names_bad_shapes():
+  with pytest.raises(ValueError, match=r"rotation must have shape \(\.\.\., 3, 3\)"):
+    geometry.mujoco_camera_extrinsics(np.zeros(3), np.eye(4))
+  with pytest.raises(ValueError, match=r"position must have shape \(\.\.\., 3\)"):
+    geometry.mujoco_camera_extrinsics(np.zeros(4), np.eye(3))

@@ -1,4 +1,4 @@
-"""Tests for vdp_jax.models.text (frozen BERT-family sentence encoder, paper Sec. III-B).
+"""Tests for vdp_jax.data.text (frozen BERT-family sentence encoder, paper Sec. III-B).
 
 Two independent references:
 
@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vdp_jax.models import text
+from vdp_jax.data import text
 
 FIXTURE = pathlib.Path(__file__).parent / "fixtures" / "text_reference.json"
 

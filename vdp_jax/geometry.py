@@ -13,9 +13,17 @@ x right, y down, z forward) and the OpenCV pinhole intrinsics K (3, 3):
 pixel-centre convention: pixel (row i, col j) spans [j, j + 1) x [i, i + 1) and has its
 centre at u = j + 0.5, v = i + 0.5, with the origin at the top-left image corner.
 
-Host-side helpers (``voxel_centers``, ``check_*``) use numpy and run once, outside jit;
+MuJoCo (and OpenGL) cameras look along their local -z with +y up and +x right; the OpenCV
+axes used here flip y and z, so a MuJoCo camera -> world rotation R becomes R diag(1, -1, -1)
+(``MUJOCO_TO_OPENCV``, ``mujoco_camera_extrinsics``). A MuJoCo camera keeps pixels square and
+fixes the vertical field of view fovy, so f = (H / 2) / tan(fovy / 2) on both axes with the
+principal point at the image centre (W / 2, H / 2) in pixel-centre coordinates
+(``fovy_intrinsics``; robosuite's ``get_camera_intrinsic_matrix`` is the same K).
+
+Host-side helpers (``voxel_centers``, ``check_*``, ``fovy_intrinsics``) use numpy and run once, outside jit;
 ``project`` and ``world_to_voxel_index`` are jnp, jittable and differentiable;
-``resize_intrinsics`` / ``crop_intrinsics`` accept numpy or jax arrays and return the same kind.
+``resize_intrinsics``, ``crop_intrinsics`` and ``mujoco_camera_extrinsics`` accept numpy or jax
+arrays and return the same kind.
 """
 
 from __future__ import annotations
@@ -34,6 +42,10 @@ _ROTATION_ATOL = 1e-3
 _EXACT_ROW_ATOL = 1e-6
 # A voxel size must divide the bounds to this relative tolerance.
 _VOXEL_SIZE_RTOL = 1e-6
+
+# MuJoCo / OpenGL camera axes (x right, y up, looking along -z) -> OpenCV axes (x right, y down,
+# looking along +z): R_opencv = R_mujoco @ MUJOCO_TO_OPENCV for camera -> world rotations.
+MUJOCO_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
 
 
 # --------------------------------------------------------------------------- voxel grid
@@ -413,3 +425,55 @@ def crop_intrinsics(K: ArrayLike, top: float, left: float):
   else:
     shift = shift.at[0, 2].set(left).at[1, 2].set(top)
   return K.astype(dtype) - shift
+
+
+# --------------------------------------------------------------------------- MuJoCo cameras
+
+
+def fovy_intrinsics(fovy_degrees: float, image_hw: Sequence[int]) -> np.ndarray:
+  """OpenCV K of a MuJoCo camera with vertical field of view ``fovy_degrees`` on an (H, W) image.
+
+  f = (H / 2) / tan(fovy / 2) for both axes (square pixels) and (cx, cy) = (W / 2, H / 2), the
+  image centre under the pixel-centre-at-+0.5 convention.
+
+  Returns:
+    (3, 3) float64 numpy array.
+  """
+  height, width = _check_image_hw(image_hw)
+  if not 0.0 < fovy_degrees < 180.0:
+    raise ValueError(f"fovy_degrees must be in (0, 180); got {fovy_degrees!r}")
+  focal = 0.5 * height / np.tan(np.radians(fovy_degrees) / 2.0)
+  return np.array([[focal, 0.0, width / 2.0], [0.0, focal, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+def mujoco_camera_extrinsics(position: ArrayLike, rotation: ArrayLike):
+  """World -> camera extrinsics (OpenCV axes) of a MuJoCo camera pose.
+
+  The camera -> world pose in MuJoCo axes is (rotation R, position p) (``data.cam_xmat`` and
+  ``data.cam_xpos``, or an MJCF camera's composed pose); with R_cv = R ``MUJOCO_TO_OPENCV``
+  the extrinsics are [[R_cv^T, -R_cv^T p], [0, 0, 0, 1]]. The axis flip negates columns and
+  the products are multiply-sums, so no GPU matmul runs them in reduced precision.
+
+  Args:
+    position: (..., 3) camera position in the world, numpy or jax.
+    rotation: (..., 3, 3) camera -> world rotation, MuJoCo camera axes.
+
+  Returns:
+    (..., 4, 4) world -> camera, jax when either input is a jax array, else float64 numpy.
+  """
+  xp = jnp if isinstance(position, jax.Array) or isinstance(rotation, jax.Array) else np
+  position = xp.asarray(position)
+  rotation = xp.asarray(rotation)
+  if rotation.ndim < 2 or rotation.shape[-2:] != (3, 3):
+    raise ValueError(f"mujoco_camera_extrinsics: rotation must have shape (..., 3, 3); got {rotation.shape}")
+  if position.ndim < 1 or position.shape[-1] != 3:
+    raise ValueError(f"mujoco_camera_extrinsics: position must have shape (..., 3); got {position.shape}")
+  dtype = xp.result_type(position.dtype, rotation.dtype, xp.float32 if xp is jnp else xp.float64)
+  flip = xp.asarray(np.diagonal(MUJOCO_TO_OPENCV), dtype)
+  world_from_camera = rotation.astype(dtype) * flip  # R @ diag(1, -1, -1): columns 1, 2 negated
+  camera_from_world = xp.swapaxes(world_from_camera, -1, -2)
+  translation = -xp.sum(camera_from_world * position.astype(dtype)[..., None, :], axis=-1)
+  camera_from_world = xp.broadcast_to(camera_from_world, translation.shape[:-1] + (3, 3))
+  top = xp.concatenate([camera_from_world, translation[..., None]], axis=-1)  # (..., 3, 4)
+  last_row = xp.broadcast_to(xp.asarray([0.0, 0.0, 0.0, 1.0], dtype), top.shape[:-2] + (1, 4))
+  return xp.concatenate([top, last_row], axis=-2)

@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _text_encoder(path: str | None) -> Callable[[list[str]], np.ndarray]:
-  from vdp_jax.models import text  # pylint: disable=import-outside-toplevel
+  from vdp_jax.data import text  # pylint: disable=import-outside-toplevel
 
   encoder = text.TextEncoder.from_directory(path)
   return lambda texts: np.asarray(encoder.embed(list(texts)), np.float32)

@@ -1,26 +1,19 @@
-"""Helpers shared by the converters: errors that name where, camera maths for MuJoCo scenes
-(robosuite / LIBERO), OpenVLA's no-op rule, and conversion counts.
+"""Helpers shared by the converters: errors that name where, rigid-pose maths and MJCF camera
+poses for MuJoCo scenes (robosuite / LIBERO), OpenVLA's no-op rule, and conversion counts.
 
-MuJoCo cameras look along their local -z with +y up; OpenCV cameras (the project convention)
-look along +z with +y down, so R_opencv = R_mujoco @ diag(1, -1, -1). A vertical field of view
-fovy on an (H, W) image gives f = (H / 2) / tan(fovy / 2) for both axes and the principal point
-at the image centre (W / 2, H / 2) in pixel-centre coordinates (robosuite's
-``get_camera_intrinsic_matrix``).
+The MuJoCo camera conventions (axes flip, K from fovy) live in ``vdp_jax.geometry``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import re
 import xml.etree.ElementTree as ElementTree
 from typing import Any, Sequence
 
 import numpy as np
-
-MUJOCO_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
 
 # OpenVLA's LIBERO regeneration (regenerate_libero_dataset.py) threshold on |action[:6]|.
 NOOP_THRESHOLD = 1e-4
@@ -108,20 +101,6 @@ def invert_pose(pose: np.ndarray) -> np.ndarray:
   """(..., 4, 4) inverse of rigid transforms."""
   R = np.swapaxes(pose[..., :3, :3], -1, -2)
   return pose_matrix(R, -(R @ pose[..., :3, 3:])[..., 0])
-
-
-def fovy_intrinsics(fovy_degrees: float, image_hw: Sequence[int]) -> np.ndarray:
-  """(3, 3) pinhole K of a MuJoCo camera with vertical field of view fovy on an (H, W) image."""
-  height, width = image_hw
-  focal = 0.5 * height / math.tan(math.radians(fovy_degrees) / 2)
-  return np.array([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
-
-
-def mujoco_camera_extrinsics(camera_to_world_mujoco: np.ndarray) -> np.ndarray:
-  """World -> camera (OpenCV axes) of a MuJoCo camera pose (camera -> world, MuJoCo axes)."""
-  pose = np.array(camera_to_world_mujoco, np.float64)
-  pose[..., :3, :3] = pose[..., :3, :3] @ MUJOCO_TO_OPENCV
-  return invert_pose(pose)
 
 
 # --------------------------------------------------------------------------- MJCF scenes

@@ -29,6 +29,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from vdp_jax import geometry
 from vdp_jax.convert import common
 from vdp_jax.data import rlds, schema
 
@@ -83,7 +84,7 @@ def scene_cameras(model_xml: str, where: str) -> dict[str, Any]:
       f"{agentview.frame!r}; only fixed agentview cameras are supported"
     )
   out = {
-    "agentview_extrinsics": common.mujoco_camera_extrinsics(agentview.pose),
+    "agentview_extrinsics": geometry.mujoco_camera_extrinsics(agentview.pose[:3, 3], agentview.pose[:3, :3]),
     "agentview_fovy": agentview.fovy,
   }
   wrist = cameras.get(CAMERAS["wrist"][1])
@@ -96,7 +97,7 @@ def scene_cameras(model_xml: str, where: str) -> dict[str, Any]:
   hand_site = common.mjcf_relative_pose(model_xml, HAND_BODY, EEF_SITE, where)
   # robosuite's eef position is the grip site's, its orientation the hand body's.
   offset = common.pose_matrix(
-    hand_camera[:3, :3] @ common.MUJOCO_TO_OPENCV, hand_camera[:3, 3] - hand_site[:3, 3]
+    hand_camera[:3, :3] @ geometry.MUJOCO_TO_OPENCV, hand_camera[:3, 3] - hand_site[:3, 3]
   )
   out.update(eye_in_hand_offset=offset, eye_in_hand_fovy=wrist.fovy)
   return out
@@ -234,12 +235,12 @@ def iter_episodes(
           # OpenGL convention (row 0 at the bottom) -> upright.
           "image_agentview": np.ascontiguousarray(obs["agentview_rgb"][keep][:, ::-1]),
           "intrinsics_agentview": np.broadcast_to(
-            common.fovy_intrinsics(cameras["agentview_fovy"], (height, width)), (kept, 3, 3)
+            geometry.fovy_intrinsics(cameras["agentview_fovy"], (height, width)), (kept, 3, 3)
           ),
           "extrinsics_agentview": np.broadcast_to(cameras["agentview_extrinsics"], (kept, 4, 4)),
           "image_wrist": np.ascontiguousarray(obs["eye_in_hand_rgb"][keep][:, ::-1]),
           "intrinsics_wrist": np.broadcast_to(
-            common.fovy_intrinsics(cameras["eye_in_hand_fovy"], (height, width)), (kept, 3, 3)
+            geometry.fovy_intrinsics(cameras["eye_in_hand_fovy"], (height, width)), (kept, 3, 3)
           ),
           "extrinsics_wrist": eye_in_hand_extrinsics(ee_pos, ee_ori, cameras["eye_in_hand_offset"]),
           "state": np.concatenate([ee_pos, ee_ori, obs["gripper_states"][keep]], axis=1),
@@ -283,7 +284,7 @@ def convert(
     src: an HDF5 file or a directory of them (e.g. one suite, one file per task).
     dst: dataset directory to create.
     dataset_name: TFDS name (default: from dst's basename).
-    embed_fn: text encoder (default: vdp_jax.models.text).
+    embed_fn: text encoder (default: vdp_jax.data.text).
     volume_bounds: stored in the episode metadata.
     remove_noops / drop_failed: OpenVLA's no-op rule and the paper's failed-demo filter.
     overwrite: replace an existing dst.

@@ -214,7 +214,7 @@ def convert(
     src: a ``trajectory.*.h5`` (its ``.json`` beside it) or a directory of them.
     dst: dataset directory to create.
     dataset_name: TFDS name (default: from dst's basename).
-    embed_fn: text encoder (default: vdp_jax.models.text).
+    embed_fn: text encoder (default: vdp_jax.data.text).
     instruction: task text (default: ``INSTRUCTIONS[env_id]``).
     volume_bounds: stored in the episode metadata.
     drop_failed: drop trajectories that do not succeed.

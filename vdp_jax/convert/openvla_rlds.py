@@ -20,6 +20,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from vdp_jax import geometry
 from vdp_jax.convert import common, libero
 from vdp_jax.data import rlds, schema
 
@@ -108,17 +109,18 @@ def iter_episodes(
     instruction = (texts[0].decode() if isinstance(texts[0], bytes) else str(texts[0])) if len(texts) else ""
     scene_type = scene_for(dataset.name, file_path, scene)
     hw = images["agentview"].shape[1:3]
+    agentview_pose = libero.agentview_camera_to_world(scene_type)
     observation = {
       "image_agentview": images["agentview"],
       "intrinsics_agentview": np.broadcast_to(
-        common.fovy_intrinsics(libero.AGENTVIEW_FOVY, hw), (num_steps, 3, 3)
+        geometry.fovy_intrinsics(libero.AGENTVIEW_FOVY, hw), (num_steps, 3, 3)
       ),
       "extrinsics_agentview": np.broadcast_to(
-        common.mujoco_camera_extrinsics(libero.agentview_camera_to_world(scene_type)), (num_steps, 4, 4)
+        geometry.mujoco_camera_extrinsics(agentview_pose[:3, 3], agentview_pose[:3, :3]), (num_steps, 4, 4)
       ),
       "image_wrist": images["wrist"],
       "intrinsics_wrist": np.broadcast_to(
-        common.fovy_intrinsics(libero.EYE_IN_HAND_FOVY, images["wrist"].shape[1:3]), (num_steps, 3, 3)
+        geometry.fovy_intrinsics(libero.EYE_IN_HAND_FOVY, images["wrist"].shape[1:3]), (num_steps, 3, 3)
       ),
       "extrinsics_wrist": libero.eye_in_hand_extrinsics(state[:, :3], state[:, 3:6]),
       "state": state,
@@ -162,7 +164,7 @@ def convert(
     src: the TFDS directory (``.../libero_spatial_no_noops/1.0.0`` or its parent).
     dst: dataset directory to create.
     dataset_name: TFDS name (default: from dst's basename).
-    embed_fn: text encoder (default: vdp_jax.models.text).
+    embed_fn: text encoder (default: vdp_jax.data.text).
     scene: force the LIBERO scene type for every episode (default: from each file name).
     volume_bounds: stored in the episode metadata.
     overwrite: replace an existing dst.

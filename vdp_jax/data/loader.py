@@ -32,7 +32,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from vdp_jax.data import rlds, transforms
+from vdp_jax.data import rlds, schema, transforms
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,7 +138,7 @@ class _SampleBuilder:
     buffer shared with the consumer) and returns the samples without them."""
     samples = self.build(specs)
     for position, sample in zip(positions, samples):
-      images[position] = sample.pop("images")
+      images[position] = sample.pop(schema.IMAGES)
     return samples
 
   def build(self, specs: np.ndarray) -> list[dict[str, np.ndarray]]:
@@ -388,8 +388,8 @@ class Loader:
           for index, item in zip(part, future.result()):
             samples[index] = item
         batch = _stack(samples)
-        batch["images"] = np.array(slots[slot])
-        yield {key: batch[key] for key in ("images", *samples[0])}
+        batch[schema.IMAGES] = np.array(slots[slot])
+        yield {key: batch[key] for key in (schema.IMAGES, *samples[0])}
     finally:
       for _, futures in pending:
         for _, future in futures:

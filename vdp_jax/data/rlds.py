@@ -42,8 +42,8 @@ _METADATA_FILE = "metadata.json"
 
 
 def default_embed_fn() -> EmbedFn:
-  """The frozen text encoder of vdp_jax.models.text with its default local weights."""
-  from vdp_jax.models import text  # pylint: disable=import-outside-toplevel
+  """The frozen text encoder of vdp_jax.data.text with its default local weights."""
+  from vdp_jax.data import text  # pylint: disable=import-outside-toplevel
 
   encoder = text.TextEncoder.from_directory(None)
   return lambda texts: np.asarray(encoder.embed(list(texts)), dtype=np.float32)
@@ -141,7 +141,7 @@ def write_episodes(
     dst: the dataset directory to create (it will hold dataset_info.json and the shards).
     dataset_name: TFDS dataset name (lower-case letters, digits, underscores).
     embed_fn: texts -> (len(texts), D) float32, used for episodes without
-      ``language_embedding``; default: the frozen encoder of ``vdp_jax.models.text``.
+      ``language_embedding``; default: the frozen encoder of ``vdp_jax.data.text``.
     episodes_per_shard: records per array_record file.
     jpeg_quality: PIL JPEG quality for the images.
     overwrite: replace an existing ``dst`` (the old one is removed only after the new one is

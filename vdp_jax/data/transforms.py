@@ -37,6 +37,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from vdp_jax import geometry
+from vdp_jax.data import schema
 
 # --------------------------------------------------------------------------- trajectory level
 
@@ -71,13 +72,91 @@ def window_indices(num_steps: int, obs_horizon: int = 2, action_horizon: int = 1
   }
 
 
+def gripper_opening_width(states: np.ndarray) -> np.ndarray:
+  """Gripper opening |q6| + |q7| from the 8-D state (eef pos 3, axis-angle 3, finger qpos 2).
+
+  The sum of absolute finger positions is the opening width for both sign conventions in
+  use: robosuite/LIBERO's Panda fingers move symmetrically with opposite signs (+q, -q) and
+  ManiSkill's with equal signs (+q, +q).
+
+  Args:
+    states: (T, 8) states.
+
+  Returns:
+    (T,) float64 widths.
+  """
+  states = np.asarray(states, dtype=np.float64)
+  return np.abs(states[:, 6]) + np.abs(states[:, 7])
+
+
+def gripper_change_points(states: np.ndarray, min_width_range: float = 0.01) -> np.ndarray:
+  """End-effector positions where the gripper switches between open and closed.
+
+  The opening width (``gripper_opening_width``) is binarised at the midpoint between the
+  episode's min and max width (closed = below it); a change point is a step t >= 1 whose
+  state differs from step t - 1, and its position is the eef position states[t, :3] at
+  that step. If the width varies by less than ``min_width_range`` over the episode the
+  gripper never really moved (only sensor noise) and no change is reported.
+
+  Args:
+    states: (T, 8) per-step states of one episode (host numpy).
+    min_width_range: minimum max - min opening width (metres of finger travel, summed
+      over both fingers) for any change to be detected. The Panda's full range is 0.08.
+
+  Returns:
+    (K, 3) float32 positions in time order; (0, 3) when the gripper never changes.
+  """
+  states = np.asarray(states, dtype=np.float64)
+  if states.ndim != 2 or states.shape[1] != 8:
+    raise ValueError(
+      f"states: expected (T, 8) = eef pos (3), axis-angle (3), gripper qpos (2), got {states.shape}"
+    )
+  if states.shape[0] < 2:
+    return np.zeros((0, 3), np.float32)
+  width = gripper_opening_width(states)
+  low, high = width.min(), width.max()
+  if high - low < min_width_range:
+    return np.zeros((0, 3), np.float32)
+  closed = width < 0.5 * (low + high)
+  steps = np.nonzero(closed[1:] != closed[:-1])[0] + 1
+  return states[steps, :3].astype(np.float32)
+
+
+def pad_points(points: np.ndarray, num_points: int) -> tuple[np.ndarray, np.ndarray]:
+  """Pads (k, 3) points to a fixed (K, 3) with a validity mask (host numpy).
+
+  Args:
+    points: (k, 3) points, k <= num_points.
+    num_points: K.
+
+  Returns:
+    points (K, 3) float32 (zeros after the first k), valid (K,) bool.
+
+  Raises:
+    ValueError: if k > K (raise K rather than silently dropping supervision).
+  """
+  points = np.asarray(points, dtype=np.float32)
+  if points.size == 0:
+    points = np.zeros((0, 3), np.float32)
+  elif points.ndim != 2 or points.shape[1] != 3:
+    raise ValueError(f"points: expected (k, 3), got {points.shape}")
+  if points.shape[0] > num_points:
+    raise ValueError(
+      f"points: got {points.shape[0]} points, more than num_points = {num_points}; increase num_points"
+    )
+  padded = np.zeros((num_points, 3), np.float32)
+  padded[: points.shape[0]] = points
+  valid = np.arange(num_points) < points.shape[0]
+  return padded, valid
+
+
 def aux_points(state: np.ndarray, max_points: int = 8) -> tuple[np.ndarray, np.ndarray]:
   """Auxiliary-mask inputs of an episode (paper Sec. III-B): eef positions where the gripper
   opens or closes, padded to ``max_points``.
 
-  Uses the model side's definition (``vdp_jax.models.tokens.gripper_change_points``: the
-  finger opening width binarised at its mid-range) so that data and loss agree. The current
-  end-effector position is also part of the mask; the policy reads it from the state.
+  The change points are ``gripper_change_points`` (the finger opening width binarised at its
+  mid-range), the definition the auxiliary loss of ``vdp_jax.models.tokens`` reads too. The
+  current end-effector position is also part of the mask; the policy reads it from the state.
 
   Args:
     state: (T, 8) eef position (3), axis-angle (3), finger qpos (2).
@@ -87,9 +166,7 @@ def aux_points(state: np.ndarray, max_points: int = 8) -> tuple[np.ndarray, np.n
   Returns:
     points (K, 3) float32 (zeros where invalid), valid (K,) bool.
   """
-  from vdp_jax.models import tokens  # pylint: disable=import-outside-toplevel
-
-  return tokens.pad_points(tokens.gripper_change_points(state), max_points)
+  return pad_points(gripper_change_points(state), max_points)
 
 
 # --------------------------------------------------------------------------- normalization
@@ -482,17 +559,17 @@ def make_sample(
     depths.append(depth)
   chunk = windows["action_index"][step]  # (Ha,)
   sample = {
-    "images": np.stack(images, 1),  # (T_obs, Ncam, H, W, 3)
-    "intrinsics": np.stack(intrinsics, 1).astype(np.float32),  # (T_obs, Ncam, 3, 3)
-    "extrinsics": np.stack(extrinsics, 1).astype(np.float32),  # (T_obs, Ncam, 4, 4)
-    "state": obs["state"][frames].astype(np.float32),  # (T_obs, 8)
+    schema.IMAGES: np.stack(images, 1),  # (T_obs, Ncam, H, W, 3)
+    schema.INTRINSICS: np.stack(intrinsics, 1).astype(np.float32),  # (T_obs, Ncam, 3, 3)
+    schema.EXTRINSICS: np.stack(extrinsics, 1).astype(np.float32),  # (T_obs, Ncam, 4, 4)
+    schema.STATE: obs["state"][frames].astype(np.float32),  # (T_obs, 8)
     "obs_pad_mask": windows["obs_pad_mask"][step],  # (T_obs,)
-    "language_embedding": steps["language_embedding"][step].astype(np.float32),  # (D,)
-    "actions": steps["action"][chunk].astype(np.float32),  # (Ha, 7)
-    "action_pad_mask": windows["action_pad_mask"][step],  # (Ha,)
-    "aux_points": aux[0],  # (K, 3)
-    "aux_points_valid": aux[1],  # (K,)
+    schema.LANGUAGE_EMBEDDING: steps["language_embedding"][step].astype(np.float32),  # (D,)
+    schema.ACTIONS: steps["action"][chunk].astype(np.float32),  # (Ha, 7)
+    schema.ACTION_PAD_MASK: windows["action_pad_mask"][step],  # (Ha,)
+    schema.AUX_POINTS: aux[0],  # (K, 3)
+    schema.AUX_POINTS_VALID: aux[1],  # (K,)
   }
   if config.depth:
-    sample["depth"] = np.stack(depths, 1)  # (T_obs, Ncam, H, W) float32
+    sample[schema.DEPTH] = np.stack(depths, 1)  # (T_obs, Ncam, H, W) float32
   return sample

@@ -32,6 +32,7 @@ import numpy as np
 from brax.envs import base as brax_base
 from mujoco import mjx
 
+from vdp_jax import geometry
 from vdp_jax.envs import perturb, render, rotations, scene
 
 State = brax_base.State
@@ -132,7 +133,9 @@ class TabletopEnv(brax_base.Env, abc.ABC):
     m = self.mj_model
     self.camera_names = tuple(c.name for c in self.camera_specs)
     self.camera_ids = tuple(m.camera(n).id for n in self.camera_names)
-    self.intrinsics = np.stack([render.intrinsics(c.fovy, config.image_hw) for c in self.camera_specs])
+    self.intrinsics = np.stack(
+      [geometry.fovy_intrinsics(c.fovy, config.image_hw) for c in self.camera_specs]
+    ).astype(np.float32)
     self._rays = [render.pixel_rays(k, config.image_hw) for k in self.intrinsics]
     self._geom_type = np.asarray(m.geom_type)
     self.base_geom_rgb = render.geom_colors(m)
@@ -429,7 +432,8 @@ class TabletopEnv(brax_base.Env, abc.ABC):
 
   def camera_extrinsics(self, data: mjx.Data, info: dict[str, Any], perturbed: bool = True) -> jax.Array:
     """(Ncam, 4, 4) world -> camera (OpenCV), with the perturbation offsets unless not `perturbed`."""
-    mats = jnp.stack([render.extrinsics(data.cam_xpos[i], data.cam_xmat[i]) for i in self.camera_ids])
+    ids = np.asarray(self.camera_ids)
+    mats = geometry.mujoco_camera_extrinsics(data.cam_xpos[ids], data.cam_xmat[ids])
     return jnp.einsum("cij,cjk->cik", info["cam_delta"], mats) if perturbed else mats
 
   def render(self, data: mjx.Data, info: dict[str, Any]):

@@ -3,7 +3,8 @@
 It produces the multi-view observations VolumeDP lifts into its voxel volume (Sec. III-A):
 for each camera, the image and the OpenCV intrinsics K and world -> camera extrinsics E of
 Eq. 2, ``[u v 1]^T z = K (E[:3, :3] p + E[:3, 3])``, with pixel (row i, col j) centred at
-``(u, v) = (j + 0.5, i + 0.5)``. One ray per pixel centre is cast with ``mjx.ray`` (vmapped
+``(u, v) = (j + 0.5, i + 0.5)`` (K and E of a MuJoCo camera: ``geometry.fovy_intrinsics`` and
+``geometry.mujoco_camera_extrinsics``). One ray per pixel centre is cast with ``mjx.ray`` (vmapped
 over pixels, so it jits and batches with the physics on any JAX device). Shading is
 Lambertian from one directional light plus ambient; depth is the camera-frame z (metres),
 0 where the ray hits nothing.
@@ -15,7 +16,6 @@ box). Geoms in group >= 3 are not rendered (helpers such as sites are never hit)
 
 from __future__ import annotations
 
-import math
 
 import jax
 import jax.numpy as jnp
@@ -23,30 +23,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-# OpenCV camera axes (x right, y down, z forward) in MuJoCo's camera frame (x right, y up, -z
-# forward): a flip of y and z.
-_CV_FROM_MJ = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
 RENDER_GROUPS = (1, 1, 1, 0, 0, 0)
 BACKGROUND_RGB = (0.78, 0.84, 0.92)
-
-
-def intrinsics(fovy_deg: float, image_hw: tuple[int, int]) -> np.ndarray:
-  """OpenCV K (3, 3) float32 of a MuJoCo camera with vertical field of view ``fovy_deg``.
-
-  MuJoCo fixes the vertical field of view and keeps pixels square; the principal point is the
-  image centre, which is (W / 2, H / 2) under the pixel-centre-at-+0.5 convention.
-  """
-  height, width = image_hw
-  focal = 0.5 * height / math.tan(math.radians(fovy_deg) / 2.0)
-  return np.array([[focal, 0.0, width / 2.0], [0.0, focal, height / 2.0], [0.0, 0.0, 1.0]], np.float32)
-
-
-def extrinsics(cam_xpos: jax.Array, cam_xmat: jax.Array) -> jax.Array:
-  """World -> camera (OpenCV axes) (4, 4) from MuJoCo's camera pose (3,), (3, 3)."""
-  rot = jnp.asarray(_CV_FROM_MJ) @ cam_xmat.T
-  trans = -rot @ cam_xpos
-  top = jnp.concatenate([rot, trans[:, None]], axis=1)
-  return jnp.concatenate([top, jnp.array([[0.0, 0.0, 0.0, 1.0]], top.dtype)], axis=0)
 
 
 def pixel_rays(K: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:

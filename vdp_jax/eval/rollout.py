@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vdp_jax import envs
+from vdp_jax.data import schema
 from vdp_jax.envs import perturb
 
 
@@ -108,12 +109,9 @@ class RandomPolicy:
     return jax.random.uniform(rng, (batch, self.horizon, 7), minval=-1.0, maxval=1.0) * scale
 
 
-DEPTH_KEY = "depth"
-
-
 def needs_depth(policy: Any) -> bool:
   """Whether ``policy`` reads observation['depth'] (its ``obs_keys`` name it)."""
-  return DEPTH_KEY in tuple(getattr(policy, "obs_keys", ()))
+  return schema.DEPTH in tuple(getattr(policy, "obs_keys", ()))
 
 
 def history_keys(env: envs.TabletopEnv, depth: bool = False) -> list[str]:
@@ -131,11 +129,11 @@ def policy_observation(
   """
   cams = env.camera_names
   obs = {
-    "images": jnp.stack([history[f"image_{c}"] for c in cams], axis=2),
-    "intrinsics": jnp.stack([history[f"intrinsics_{c}"] for c in cams], axis=2),
-    "extrinsics": jnp.stack([history[f"extrinsics_{c}"] for c in cams], axis=2),
-    "state": history["state"],
-    "language_embedding": language_embedding,
+    schema.IMAGES: jnp.stack([history[f"image_{c}"] for c in cams], axis=2),
+    schema.INTRINSICS: jnp.stack([history[f"intrinsics_{c}"] for c in cams], axis=2),
+    schema.EXTRINSICS: jnp.stack([history[f"extrinsics_{c}"] for c in cams], axis=2),
+    schema.STATE: history["state"],
+    schema.LANGUAGE_EMBEDDING: language_embedding,
   }
   if depth:
     missing = [f"depth_{c}" for c in cams if f"depth_{c}" not in history]
@@ -144,7 +142,7 @@ def policy_observation(
         f"policy_observation: depth=True needs history keys {missing} (B, T, H, W); build the env "
         f"with EnvConfig.depth=True (envs.make(..., depth=True)); got keys {sorted(history)}"
       )
-    obs[DEPTH_KEY] = jnp.stack([history[f"depth_{c}"] for c in cams], axis=2).astype(jnp.float32)
+    obs[schema.DEPTH] = jnp.stack([history[f"depth_{c}"] for c in cams], axis=2).astype(jnp.float32)
   return obs
 
 

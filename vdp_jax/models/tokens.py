@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vdp_jax import geometry
+from vdp_jax.data.transforms import gripper_change_points, gripper_opening_width, pad_points  # noqa: F401
 
 Dtype = Any
 
@@ -419,84 +420,6 @@ class ConvVolumeToken(nn.Module):
 
 
 # --------------------------------------------------------------------- auxiliary mask
-
-
-def gripper_opening_width(states: np.ndarray) -> np.ndarray:
-  """Gripper opening |q6| + |q7| from the 8-D state (eef pos 3, axis-angle 3, finger qpos 2).
-
-  The sum of absolute finger positions is the opening width for both sign conventions in
-  use: robosuite/LIBERO's Panda fingers move symmetrically with opposite signs (+q, -q) and
-  ManiSkill's with equal signs (+q, +q).
-
-  Args:
-    states: (T, 8) states.
-
-  Returns:
-    (T,) float64 widths.
-  """
-  states = np.asarray(states, dtype=np.float64)
-  return np.abs(states[:, 6]) + np.abs(states[:, 7])
-
-
-def gripper_change_points(states: np.ndarray, min_width_range: float = 0.01) -> np.ndarray:
-  """End-effector positions where the gripper switches between open and closed.
-
-  The opening width (``gripper_opening_width``) is binarised at the midpoint between the
-  episode's min and max width (closed = below it); a change point is a step t >= 1 whose
-  state differs from step t - 1, and its position is the eef position states[t, :3] at
-  that step. If the width varies by less than ``min_width_range`` over the episode the
-  gripper never really moved (only sensor noise) and no change is reported.
-
-  Args:
-    states: (T, 8) per-step states of one episode (host numpy).
-    min_width_range: minimum max - min opening width (metres of finger travel, summed
-      over both fingers) for any change to be detected. The Panda's full range is 0.08.
-
-  Returns:
-    (K, 3) float32 positions in time order; (0, 3) when the gripper never changes.
-  """
-  states = np.asarray(states, dtype=np.float64)
-  if states.ndim != 2 or states.shape[1] != 8:
-    raise ValueError(
-      f"states: expected (T, 8) = eef pos (3), axis-angle (3), gripper qpos (2), got {states.shape}"
-    )
-  if states.shape[0] < 2:
-    return np.zeros((0, 3), np.float32)
-  width = gripper_opening_width(states)
-  low, high = width.min(), width.max()
-  if high - low < min_width_range:
-    return np.zeros((0, 3), np.float32)
-  closed = width < 0.5 * (low + high)
-  steps = np.nonzero(closed[1:] != closed[:-1])[0] + 1
-  return states[steps, :3].astype(np.float32)
-
-
-def pad_points(points: np.ndarray, num_points: int) -> tuple[np.ndarray, np.ndarray]:
-  """Pads (k, 3) points to a fixed (K, 3) with a validity mask (host numpy).
-
-  Args:
-    points: (k, 3) points, k <= num_points.
-    num_points: K.
-
-  Returns:
-    points (K, 3) float32 (zeros after the first k), valid (K,) bool.
-
-  Raises:
-    ValueError: if k > K (raise K rather than silently dropping supervision).
-  """
-  points = np.asarray(points, dtype=np.float32)
-  if points.size == 0:
-    points = np.zeros((0, 3), np.float32)
-  elif points.ndim != 2 or points.shape[1] != 3:
-    raise ValueError(f"points: expected (k, 3), got {points.shape}")
-  if points.shape[0] > num_points:
-    raise ValueError(
-      f"points: got {points.shape[0]} points, more than num_points = {num_points}; increase num_points"
-    )
-  padded = np.zeros((num_points, 3), np.float32)
-  padded[: points.shape[0]] = points
-  valid = np.arange(num_points) < points.shape[0]
-  return padded, valid
 
 
 def tool_point(states: jax.Array, offset) -> jax.Array:

@@ -14,36 +14,20 @@ model, 20 steps, batch 4) for a smoke run.
 
 import ml_collections
 
-from vdp_jax import presets
+from vdp_jax import presets, workspaces
 
-# Volume bounds r per suite, robosuite world coordinates in metres ((xmin, ymin, zmin), (xmax,
-# ymax, zmax)). How they were chosen (Sec. III-A: "cover the objects of interest and the end
-# effector"): LIBERO's table-top scenes put the table surface at z ~ 0.90 with the objects
-# within ~0.25 m of the table centre (the origin in x, y) and the gripper working up to ~0.35 m
-# above the table; LIBERO-Object is a floor scene (agentview camera at z = 0.65 instead of 1.61,
-# vdp_jax/convert/libero.py AGENTVIEW_POS) whose objects lie near z = 0; LIBERO-Long mixes
-# kitchen, living-room and study scenes, so its box is the widest. The extent along each axis
-# is kept near 0.4-0.6 m so a 40-voxel axis has the paper's ~1-1.5 cm voxels (0.9 m in z for Long,
-# whose scenes differ in table height: 2.3 cm voxels there). vdp_jax.train
-# warns when the dataset's end-effector range (its norm statistics) leaves the box; check that
-# warning on a new dataset before a long run.
+# Volume bounds r per suite: vdp_jax.workspaces.LIBERO_SUITES (how they were chosen is written
+# there). vdp_jax.train refuses a dataset whose stored bounds differ, and warns when the
+# dataset's end-effector range (its norm statistics) leaves the box; check that warning on a new
+# dataset before a long run.
 SUITES = {
-  "spatial": {
-    "dataset": "libero_spatial",
-    "bounds": ((-0.30, -0.30, 0.85), (0.30, 0.30, 1.25)),  # bowls / plates / cabinet on one table
-  },
-  "object": {
-    "dataset": "libero_object",
-    "bounds": ((-0.30, -0.30, -0.05), (0.30, 0.30, 0.35)),  # floor scene: grocery items and basket near z = 0
-  },
-  "goal": {
-    "dataset": "libero_goal",
-    "bounds": ((-0.30, -0.30, 0.85), (0.30, 0.30, 1.25)),  # same table scene as spatial, stove / rack on it
-  },
-  "long": {
-    "dataset": "libero_10",
-    "bounds": ((-0.35, -0.35, 0.40), (0.35, 0.35, 1.30)),  # mixed scenes: lowest living-room table to kitchen
-  },
+  suite: {"dataset": dataset, "bounds": workspaces.LIBERO_SUITES[dataset]}
+  for suite, dataset in (
+    ("spatial", "libero_spatial"),
+    ("object", "libero_object"),
+    ("goal", "libero_goal"),
+    ("long", "libero_10"),
+  )
 }
 
 

@@ -15,12 +15,10 @@ launch/quickstart.sh).
 
 import ml_collections
 
-from vdp_jax import presets
+from vdp_jax import presets, workspaces
 
-# The MJX scenes share one table-top layout (vdp_jax/envs/base.py TabletopEnv.volume_bounds):
-# the reachable TCP box of the gripper (x 0.15-0.85, y +-0.35, z up to 0.40) extended 2 cm below
-# the table surface so objects resting on it are inside the volume.
-BOUNDS = ((0.15, -0.35, -0.02), (0.85, 0.35, 0.40))
+# The MJX scenes share one table-top layout (vdp_jax.workspaces, TabletopEnv.volume_bounds).
+BOUNDS = workspaces.MJX_TABLETOP
 # Task -> cameras (the env's default: a wrist camera where the paper's ManiSkill task has one).
 TASKS = {
   "poke_cube": ("front",),

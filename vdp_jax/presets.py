@@ -11,6 +11,8 @@ Sizes:
 
 import ml_collections
 
+from vdp_jax import workspaces
+
 
 def model_config(size: str = "paper") -> ml_collections.ConfigDict:
   """VolumeDP model fields; every size is a config field (paper Sec. III, IV-A)."""
@@ -32,7 +34,7 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
   c.volume.grid_shape = (40, 40, 40)
   # Task-specific (Sec. III-A): a cuboid around the objects and the end effector. This default is
   # LIBERO's table-top workspace in robosuite world coordinates (metres); task configs override.
-  c.volume.bounds = ((-0.3, -0.3, 0.85), (0.3, 0.3, 1.25))
+  c.volume.bounds = workspaces.LIBERO_TABLE
   c.volume.num_heads = 4
   c.volume.num_points = 4
   c.volume.num_layers = 1

@@ -8,6 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
+from vdp_jax import workspaces
 from vdp_jax.convert import common, libero
 from vdp_jax.data import rlds, schema
 
@@ -66,6 +67,20 @@ def libero_file(tmp_path):
   path = tmp_path / "put_the_bowl_on_the_plate_demo.hdf5"
   write_libero_hdf5(path, demos)
   return path, demos
+
+
+def test_convert_stores_the_suite_bounds_unless_given(libero_file, tmp_path):
+  path, _ = libero_file
+  with h5py.File(path, "r+") as f:
+    f["data"].attrs["bddl_file_name"] = "libero/bddl_files/libero_object/pick_up_the_ketchup.bddl"
+  libero.convert(path, tmp_path / "suite", embed_fn=fake_embed, progress=False)
+  for episode in rlds.read_episodes(tmp_path / "suite", decode_images=False):
+    np.testing.assert_allclose(
+      episode["episode_metadata"]["volume_bounds"], workspaces.LIBERO_SUITES["libero_object"], atol=1e-7
+    )
+  given = ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+  libero.convert(path, tmp_path / "given", embed_fn=fake_embed, progress=False, volume_bounds=given)
+  rlds.check_dataset_bounds([tmp_path / "given"], given)
 
 
 def test_convert_projects_eef_onto_marker_and_filters(libero_file, tmp_path):

@@ -8,6 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
+from vdp_jax import workspaces
 from vdp_jax.convert import common, maniskill
 from vdp_jax.data import rlds, schema
 
@@ -90,6 +91,8 @@ def test_convert_projects_tcp_onto_marker(tmp_path):
   with h5py.File(path) as f:
     raw_actions = f["traj_0/actions"][()]
     tcp = f["traj_0/obs/extra/tcp_pose"][()]
+  # PickCube is not one of the paper's tasks: the generic table-top box.
+  rlds.check_dataset_bounds([tmp_path / "out"], workspaces.MANISKILL_TABLE)
   first = episodes[0]["steps"]
   assert first["language_instruction"] == maniskill.INSTRUCTIONS["PickCube-v1"]
   np.testing.assert_allclose(first["action"][:, :6], raw_actions[:, :6])

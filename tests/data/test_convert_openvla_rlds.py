@@ -7,6 +7,7 @@ import os
 import numpy as np
 import pytest
 
+from vdp_jax import workspaces
 from vdp_jax.convert import common, openvla_rlds
 from vdp_jax.data import rlds
 
@@ -116,6 +117,7 @@ def test_convert_unmirrors_and_projects_eef_onto_marker(tmp_path):
     tmp_path / "libero_spatial_no_noops", tmp_path / "out", embed_fn=fake_embed, progress=False
   )
   assert stats.episodes_written == 2 and summary.num_steps == 17
+  rlds.check_dataset_bounds([tmp_path / "out"], workspaces.LIBERO_SUITES["libero_spatial"])
   episodes = list(rlds.read_episodes(tmp_path / "out"))
   for episode, demo in zip(episodes, demos):
     np.testing.assert_allclose(episode["steps"]["action"], demo["actions"], rtol=1e-6)

@@ -53,7 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
       "--volume_bounds",
       type=_bounds,
       default=None,
-      help="xmin,ymin,zmin,xmax,ymax,zmax stored in the episode metadata",
+      help="xmin,ymin,zmin,xmax,ymax,zmax stored in the episode metadata (default: the suite's or "
+      "task's bounds, vdp_jax.workspaces)",
     )
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     if name == "libero":

@@ -29,7 +29,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from vdp_jax import geometry
+from vdp_jax import geometry, workspaces
 from vdp_jax.convert import common
 from vdp_jax.data import rlds, schema
 
@@ -54,8 +54,6 @@ AGENTVIEW_POS = {
 EYE_IN_HAND_OFFSET = np.array(
   [[0.0, -1.0, 0.0, 0.05], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, -0.097], [0.0, 0.0, 0.0, 1.0]]
 )
-# Table-top workspace in robosuite world coordinates (vdp_jax/presets.py default).
-DEFAULT_VOLUME_BOUNDS = ((-0.3, -0.3, 0.85), (0.3, 0.3, 1.25))
 
 
 def agentview_camera_to_world(scene: str) -> np.ndarray:
@@ -160,11 +158,15 @@ def _demo_names(data) -> list[str]:
 def iter_episodes(
   files: Sequence[str],
   stats: common.ConversionStats,
-  volume_bounds=DEFAULT_VOLUME_BOUNDS,
+  volume_bounds: workspaces.Bounds | None = None,
   remove_noops: bool = True,
   drop_failed: bool = True,
 ) -> Iterator[dict[str, Any]]:
-  """Yields the schema episodes of LIBERO HDF5 files (validated; see the module docstring)."""
+  """Yields the schema episodes of LIBERO HDF5 files (validated; see the module docstring).
+
+  ``volume_bounds`` None stores the bounds of each file's suite (``vdp_jax.workspaces``), named
+  by its ``bddl_file_name`` or its path.
+  """
   import h5py  # pylint: disable=import-outside-toplevel
 
   for path in files:
@@ -184,6 +186,7 @@ def iter_episodes(
         raise common.ConversionError(f"{path}: data attribute 'problem_info' has no 'language_instruction'")
       instruction = str(problem["language_instruction"]).strip()
       bddl = _attr(data, "bddl_file_name", f"{path}: data")
+      bounds = volume_bounds or workspaces.libero_bounds(str(bddl), path)
       image_hw = None
       for demo_name in _demo_names(data):
         where = f"{path}: data/{demo_name}"
@@ -255,7 +258,7 @@ def iter_episodes(
           "episode_metadata": {
             "file_path": os.path.abspath(path),
             "success": True,
-            "volume_bounds": np.asarray(volume_bounds, np.float32),
+            "volume_bounds": np.asarray(bounds, np.float32),
             "episode_id": demo_name,
             "bddl_file_name": str(bddl),
           },
@@ -272,7 +275,7 @@ def convert(
   *,
   dataset_name: str | None = None,
   embed_fn: rlds.EmbedFn | None = None,
-  volume_bounds=DEFAULT_VOLUME_BOUNDS,
+  volume_bounds: workspaces.Bounds | None = None,
   remove_noops: bool = True,
   drop_failed: bool = True,
   overwrite: bool = False,
@@ -285,7 +288,7 @@ def convert(
     dst: dataset directory to create.
     dataset_name: TFDS name (default: from dst's basename).
     embed_fn: text encoder (default: vdp_jax.data.text).
-    volume_bounds: stored in the episode metadata.
+    volume_bounds: stored in the episode metadata (default: the suite's, see ``iter_episodes``).
     remove_noops / drop_failed: OpenVLA's no-op rule and the paper's failed-demo filter.
     overwrite: replace an existing dst.
     progress: tqdm bar over episodes.

@@ -26,6 +26,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from vdp_jax import workspaces
 from vdp_jax.convert import common
 from vdp_jax.data import rlds, schema
 
@@ -43,7 +44,6 @@ INSTRUCTIONS = {
   "PushT-v1": "push the T-shaped block onto the target",
   "RollBall-v1": "roll the ball to the goal region",
 }
-DEFAULT_VOLUME_BOUNDS = ((-0.4, -0.4, 0.0), (0.4, 0.4, 0.5))
 
 
 def source_files(src: str | os.PathLike) -> list[tuple[str, str]]:
@@ -81,11 +81,14 @@ def iter_episodes(
   pairs: Sequence[tuple[str, str]],
   stats: common.ConversionStats,
   instruction: str | None = None,
-  volume_bounds=DEFAULT_VOLUME_BOUNDS,
+  volume_bounds: workspaces.Bounds | None = None,
   drop_failed: bool = True,
   cameras: Sequence[str] | None = None,
 ) -> Iterator[dict[str, Any]]:
-  """Yields schema episodes of ManiSkill3 trajectory files (see the module docstring)."""
+  """Yields schema episodes of ManiSkill3 trajectory files (see the module docstring).
+
+  ``volume_bounds`` None stores the bounds of each file's env_id (``vdp_jax.workspaces``).
+  """
   import h5py  # pylint: disable=import-outside-toplevel
 
   for h5_path, json_path in pairs:
@@ -100,6 +103,7 @@ def iter_episodes(
     env_id = env_info.get("env_id", "")
     control_mode = env_info.get("env_kwargs", {}).get("control_mode")
     text = instruction or INSTRUCTIONS.get(env_id)
+    bounds = volume_bounds or workspaces.maniskill_bounds(env_id)
     if text is None:
       raise common.ConversionError(
         f"{json_path}: no instruction known for env_id {env_id!r}; pass instruction= (--instruction)"
@@ -184,7 +188,7 @@ def iter_episodes(
           "episode_metadata": {
             "file_path": os.path.abspath(h5_path),
             "success": bool(success),
-            "volume_bounds": np.asarray(volume_bounds, np.float32),
+            "volume_bounds": np.asarray(bounds, np.float32),
             "episode_id": f"traj_{episode_id}",
             "env_id": env_id,
           },
@@ -202,7 +206,7 @@ def convert(
   dataset_name: str | None = None,
   embed_fn: rlds.EmbedFn | None = None,
   instruction: str | None = None,
-  volume_bounds=DEFAULT_VOLUME_BOUNDS,
+  volume_bounds: workspaces.Bounds | None = None,
   drop_failed: bool = True,
   cameras: Sequence[str] | None = None,
   overwrite: bool = False,
@@ -216,7 +220,7 @@ def convert(
     dataset_name: TFDS name (default: from dst's basename).
     embed_fn: text encoder (default: vdp_jax.data.text).
     instruction: task text (default: ``INSTRUCTIONS[env_id]``).
-    volume_bounds: stored in the episode metadata.
+    volume_bounds: stored in the episode metadata (default: the env_id's, see ``iter_episodes``).
     drop_failed: drop trajectories that do not succeed.
     cameras: sensor names to keep (default: all).
     overwrite: replace an existing dst.

@@ -20,7 +20,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from vdp_jax import geometry
+from vdp_jax import geometry, workspaces
 from vdp_jax.convert import common, libero
 from vdp_jax.data import rlds, schema
 
@@ -69,9 +69,13 @@ def iter_episodes(
   src: str,
   stats: common.ConversionStats,
   scene: str | None = None,
-  volume_bounds=libero.DEFAULT_VOLUME_BOUNDS,
+  volume_bounds: workspaces.Bounds | None = None,
 ) -> Iterator[dict[str, Any]]:
-  """Yields schema episodes of an OpenVLA LIBERO RLDS dataset directory."""
+  """Yields schema episodes of an OpenVLA LIBERO RLDS dataset directory.
+
+  ``volume_bounds`` None stores the bounds of the LIBERO suite (``vdp_jax.workspaces``) named by
+  the dataset's name (``libero_spatial_no_noops``) or each episode's source file path.
+  """
   path = _find_dataset_dir(os.fspath(src))
   try:
     dataset = rlds.RLDSDataset(path)
@@ -136,7 +140,9 @@ def iter_episodes(
       "episode_metadata": {
         "file_path": file_path or path,
         "success": True,
-        "volume_bounds": np.asarray(volume_bounds, np.float32),
+        "volume_bounds": np.asarray(
+          volume_bounds or workspaces.libero_bounds(dataset.name, file_path), np.float32
+        ),
         "episode_id": str(index),
         "scene": scene_type,
       },
@@ -154,7 +160,7 @@ def convert(
   dataset_name: str | None = None,
   embed_fn: rlds.EmbedFn | None = None,
   scene: str | None = None,
-  volume_bounds=libero.DEFAULT_VOLUME_BOUNDS,
+  volume_bounds: workspaces.Bounds | None = None,
   overwrite: bool = False,
   progress: bool = True,
 ) -> tuple[rlds.WriteSummary, common.ConversionStats]:
@@ -166,7 +172,7 @@ def convert(
     dataset_name: TFDS name (default: from dst's basename).
     embed_fn: text encoder (default: vdp_jax.data.text).
     scene: force the LIBERO scene type for every episode (default: from each file name).
-    volume_bounds: stored in the episode metadata.
+    volume_bounds: stored in the episode metadata (default: the suite's, see ``iter_episodes``).
     overwrite: replace an existing dst.
     progress: tqdm bar.
   """

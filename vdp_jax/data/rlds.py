@@ -31,6 +31,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from vdp_jax import geometry
 from vdp_jax.data import schema
 
 EmbedFn = Callable[[list[str]], np.ndarray]
@@ -39,6 +40,10 @@ VERSION = "1.0.0"
 SPLIT = "train"
 _TEMPLATE = "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_INDEX}-of-{NUM_SHARDS}"
 _METADATA_FILE = "metadata.json"
+# metadata.json key: the distinct episode_metadata/volume_bounds of the dataset's episodes.
+_BOUNDS_KEY = "volume_bounds"
+# Stored bounds are float32; a configured box matches them to this absolute tolerance (metres).
+_BOUNDS_ATOL = 1e-6
 
 
 def default_embed_fn() -> EmbedFn:
@@ -193,6 +198,7 @@ def write_episodes(
     digest = hashlib.sha256()
     num_steps = 0
     lengths: list[int] = []
+    bounds: list[list[list[float]]] = []  # distinct episode_metadata/volume_bounds, first seen first
     for index, raw in enumerate(iterator):
       where = f"{dataset_name} episode {index}"
       episode = _prepare(raw, where, embed)
@@ -219,6 +225,9 @@ def write_episodes(
       digest.update(hashlib.sha256(record).digest())
       shard_lengths[-1] += 1
       lengths.append(int(episode["steps"]["action"].shape[0]))
+      episode_bounds = episode["episode_metadata"]["volume_bounds"].tolist()
+      if episode_bounds not in bounds:
+        bounds.append(episode_bounds)
       num_steps += lengths[-1]
     if writer is not None:
       writer.close()
@@ -246,6 +255,7 @@ def write_episodes(
       "text_dim": signature["text_dim"],
       "schema": "vdp_jax rlds v1",
       "episode_lengths": lengths,
+      _BOUNDS_KEY: bounds,
       **((extra_info() if callable(extra_info) else extra_info) or {}),
     }
     tfds.folder_dataset.write_metadata(
@@ -424,6 +434,27 @@ class RLDSDataset:
       digest.update(f"{name}:{os.path.getsize(os.path.join(self.path, name))}".encode())
     return digest.hexdigest()
 
+  def volume_bounds(self) -> list[tuple[np.ndarray, int]]:
+    """Distinct ``episode_metadata/volume_bounds`` of the dataset, each with the first episode
+    index that has it: (float64 (2, 3) bounds, episode) pairs.
+
+    Read from metadata.json when the writer recorded them there (cheap); otherwise (datasets
+    written elsewhere or before the writer recorded them) from every episode's record.
+    """
+    if _BOUNDS_KEY in self.metadata:
+      return [(np.asarray(b, np.float64), -1) for b in self.metadata[_BOUNDS_KEY]]
+    found: list[tuple[np.ndarray, int]] = []
+    for index in range(len(self)):
+      meta = self.raw(index).get("episode_metadata", {})
+      if _BOUNDS_KEY not in meta:
+        raise schema.SchemaError(
+          f"{self.path}: episode {index}: missing key 'episode_metadata/{_BOUNDS_KEY}'"
+        )
+      value = np.asarray(meta[_BOUNDS_KEY], np.float64)
+      if not any(np.array_equal(value, b) for b, _ in found):
+        found.append((value, index))
+    return found
+
   def raw(self, index: int) -> dict[str, Any]:
     """Parsed record ``index`` (see class docstring)."""
     if not 0 <= index < len(self):
@@ -465,3 +496,53 @@ def read_episodes(path: str | os.PathLike, decode_images: bool = True) -> Iterat
   dataset = RLDSDataset(path)
   for index in range(len(dataset)):
     yield dataset.episode(index, decode_images=decode_images)
+
+
+def _format_bounds(bounds: np.ndarray) -> str:
+  return str(tuple(tuple(round(float(v), 6) for v in row) for row in bounds))
+
+
+def check_dataset_bounds(
+  datasets: Sequence[str | os.PathLike | RLDSDataset], bounds: Any, *, atol: float = _BOUNDS_ATOL
+) -> None:
+  """Checks that every dataset's stored volume bounds equal the model's (paper Sec. III-A).
+
+  Each episode stores the box its converter or collector meant the voxel volume to cover
+  (``episode_metadata/volume_bounds``); a model trained with another box lifts the images into
+  a volume that misses part of the scene, silently. Call once before training with
+  ``config.model.volume.bounds``.
+
+  Args:
+    datasets: RLDS dataset directories (or opened ``RLDSDataset``s).
+    bounds: the configured ((xmin, ymin, zmin), (xmax, ymax, zmax)), metres.
+    atol: absolute tolerance in metres (the stored bounds are float32).
+
+  Raises:
+    ValueError: naming the dataset path (and the first episode with the differing bounds when
+      read from the records), the stored and the configured bounds, and which coordinates
+      differ.
+  """
+  want = geometry.check_bounds(bounds)
+  for item in datasets:
+    dataset = item if isinstance(item, RLDSDataset) else RLDSDataset(item)
+    for stored, episode in dataset.volume_bounds():
+      if stored.shape != (2, 3):
+        raise ValueError(
+          f"{dataset.path}: key 'episode_metadata/{_BOUNDS_KEY}': expected shape (2, 3), got {stored.shape}"
+        )
+      differ = np.abs(stored - want) > atol
+      if not differ.any():
+        continue
+      names = [
+        f"{axis}{side} {stored[row, col]:.6g} vs {want[row, col]:.6g}"
+        for row, side in enumerate(("min", "max"))
+        for col, axis in enumerate("xyz")
+        if differ[row, col]
+      ]
+      where = f"{dataset.path}" + (f" episode {episode}" if episode >= 0 else "")
+      raise ValueError(
+        f"{where}: stored episode_metadata/{_BOUNDS_KEY} {_format_bounds(stored)} differ from "
+        f"config.model.volume.bounds {_format_bounds(want)} at {', '.join(names)} (stored vs "
+        "configured); train with the bounds the data was made for, or convert / collect it "
+        "again with these bounds (--volume_bounds)"
+      )

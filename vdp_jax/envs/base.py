@@ -32,7 +32,7 @@ import numpy as np
 from brax.envs import base as brax_base
 from mujoco import mjx
 
-from vdp_jax import geometry
+from vdp_jax import geometry, workspaces
 from vdp_jax.envs import perturb, render, rotations, scene
 
 State = brax_base.State
@@ -78,7 +78,7 @@ class EnvConfig:
 
 
 # Reachable TCP box (world, m): keeps the gripper above the table and inside the camera view.
-WORKSPACE = np.array([[0.15, -0.35, 0.012], [0.85, 0.35, 0.40]], np.float32)
+WORKSPACE = np.array(workspaces.MJX_TCP_BOX, np.float32)
 
 
 class TabletopEnv(brax_base.Env, abc.ABC):
@@ -93,10 +93,7 @@ class TabletopEnv(brax_base.Env, abc.ABC):
   default_episode_length: int = 100
   default_wrist_camera: bool = False
   # (2, 3) world box that the policy's voxel volume covers (metadata volume_bounds).
-  volume_bounds: tuple[tuple[float, float, float], tuple[float, float, float]] = (
-    (0.15, -0.35, -0.02),
-    (0.85, 0.35, 0.40),
-  )
+  volume_bounds: workspaces.Bounds = workspaces.MJX_TABLETOP
 
   def __init__(self, config: EnvConfig = EnvConfig()):
     self.config = config

@@ -1,4 +1,4 @@
-"""LIBERO HDF5 demonstrations -> vdp_jax RLDS (shared/DESIGN.md "Data"; paper Sec. IV-A).
+"""LIBERO HDF5 demonstrations -> vdp_jax RLDS (paper Sec. IV-A).
 
 Source layout (LIBERO's ``scripts/create_dataset.py``): ``data`` with attributes
 ``problem_info`` (JSON with ``language_instruction``), ``bddl_file_name`` and ``env_args``, and
@@ -186,7 +186,7 @@ def iter_episodes(
         raise common.ConversionError(f"{path}: data attribute 'problem_info' has no 'language_instruction'")
       instruction = str(problem["language_instruction"]).strip()
       bddl = _attr(data, "bddl_file_name", f"{path}: data")
-      bounds = volume_bounds or workspaces.libero_bounds(str(bddl), path)
+      bounds = volume_bounds if volume_bounds is not None else workspaces.libero_bounds(str(bddl), path)
       image_hw = None
       for demo_name in _demo_names(data):
         where = f"{path}: data/{demo_name}"

@@ -103,7 +103,7 @@ def iter_episodes(
     env_id = env_info.get("env_id", "")
     control_mode = env_info.get("env_kwargs", {}).get("control_mode")
     text = instruction or INSTRUCTIONS.get(env_id)
-    bounds = volume_bounds or workspaces.maniskill_bounds(env_id)
+    bounds = volume_bounds if volume_bounds is not None else workspaces.maniskill_bounds(env_id)
     if text is None:
       raise common.ConversionError(
         f"{json_path}: no instruction known for env_id {env_id!r}; pass instruction= (--instruction)"

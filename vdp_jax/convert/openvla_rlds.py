@@ -141,7 +141,8 @@ def iter_episodes(
         "file_path": file_path or path,
         "success": True,
         "volume_bounds": np.asarray(
-          volume_bounds or workspaces.libero_bounds(dataset.name, file_path), np.float32
+          workspaces.libero_bounds(dataset.name, file_path) if volume_bounds is None else volume_bounds,
+          np.float32,
         ),
         "episode_id": str(index),
         "scene": scene_type,

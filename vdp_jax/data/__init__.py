@@ -1,5 +1,5 @@
 """RLDS data for vdp_jax: one trajectory schema, TFDS files without TensorFlow, transforms and
-the training loader (shared/DESIGN.md "Data").
+the training loader.
 
     from vdp_jax.data import rlds, loader
     rlds.write_episodes(episodes, "data/my_task", "my_task")          # atomic, validated

@@ -1,4 +1,4 @@
-"""The one trajectory schema (RLDS) every source is converted into (shared/DESIGN.md, "Data").
+"""The one trajectory schema (RLDS) every source is converted into.
 
 An episode in memory is a nested dict of per-episode stacked numpy arrays (T steps):
 

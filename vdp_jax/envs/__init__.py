@@ -1,4 +1,4 @@
-"""MJX tabletop tasks (shared/DESIGN.md "Environments"): registry and ``make``.
+"""MJX tabletop tasks: registry and ``make``.
 
 ``make(name, **config_fields)`` builds a task with an ``EnvConfig``; ``TASKS`` lists the
 registered names.

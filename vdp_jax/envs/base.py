@@ -1,7 +1,7 @@
 """Brax-style MJX tabletop environment: pure ``reset(rng)`` / ``step(state, action)``.
 
 The environment produces the observations and consumes the actions of the policy of Sec. III
-(shared/DESIGN.md conventions):
+under these conventions:
   * action (7,): delta TCP position (3, metres, each axis clipped to ``max_pos_step``), delta
     axis-angle rotation in the world frame (3, radians, norm clipped to ``max_rot_step``),
     gripper command in [-1, 1] (-1 open, +1 close; values between set a proportional finger

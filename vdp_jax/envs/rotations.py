@@ -1,7 +1,7 @@
 """Quaternion / axis-angle helpers (MuJoCo quaternion order w, x, y, z), pure jnp.
 
 Used for the 7-D action's delta axis-angle and the 8-D state's eef axis-angle
-(shared/DESIGN.md, action/state conventions).
+(the action / state conventions of vdp_jax.envs.base).
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import pathlib
 import re
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -25,9 +26,14 @@ def readme_model_example() -> str:
 
 
 def test_readme_model_example_runs_from_a_wheel(tmp_path):
+  # Built from a copy, so that the build's own build/ directory stays out of the checkout.
+  source = tmp_path / "source"
+  shutil.copytree(ROOT / "vdp_jax", source / "vdp_jax", ignore=shutil.ignore_patterns("__pycache__"))
+  for name in ("pyproject.toml", "README.md"):
+    shutil.copy(ROOT / name, source / name)
   wheels = tmp_path / "wheels"
   build = subprocess.run(
-    [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(ROOT)],
+    [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(source)],
     capture_output=True,
     text=True,
     timeout=600,

@@ -66,7 +66,8 @@ def define_flags(flag_values: flags.FlagValues) -> flags.FlagValues:
     _BoundsParser(),
     "volume_bounds",
     None,
-    "xmin,ymin,zmin,xmax,ymax,zmax stored in the episode metadata",
+    "xmin,ymin,zmin,xmax,ymax,zmax stored in the episode metadata (default: the suite's or task's "
+    "bounds, vdp_jax.workspaces)",
     serializer=flags.ArgumentSerializer(),
     **fv,
   )
@@ -99,7 +100,7 @@ def check_source(args: types.SimpleNamespace) -> None:
 
 
 def _text_encoder(path: str | None) -> Callable[[list[str]], np.ndarray]:
-  from vdp_jax.models import text  # pylint: disable=import-outside-toplevel
+  from vdp_jax.data import text  # pylint: disable=import-outside-toplevel
 
   encoder = text.TextEncoder.from_directory(path)
   return lambda texts: np.asarray(encoder.embed(list(texts)), np.float32)

@@ -1,4 +1,4 @@
-"""LIBERO HDF5 demonstrations -> vdp_jax RLDS (shared/DESIGN.md "Data"; paper Sec. IV-A).
+"""LIBERO HDF5 demonstrations -> vdp_jax RLDS (paper Sec. IV-A).
 
 Source layout (LIBERO's ``scripts/create_dataset.py``): ``data`` with attributes
 ``problem_info`` (JSON with ``language_instruction``), ``bddl_file_name`` and ``env_args``, and
@@ -29,6 +29,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from vdp_jax import geometry, workspaces
 from vdp_jax.convert import common
 from vdp_jax.data import rlds, schema
 
@@ -53,8 +54,6 @@ AGENTVIEW_POS = {
 EYE_IN_HAND_OFFSET = np.array(
   [[0.0, -1.0, 0.0, 0.05], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, -0.097], [0.0, 0.0, 0.0, 1.0]]
 )
-# Table-top workspace in robosuite world coordinates (vdp_jax/presets.py default).
-DEFAULT_VOLUME_BOUNDS = ((-0.3, -0.3, 0.85), (0.3, 0.3, 1.25))
 
 
 def agentview_camera_to_world(scene: str) -> np.ndarray:
@@ -83,7 +82,7 @@ def scene_cameras(model_xml: str, where: str) -> dict[str, Any]:
       f"{agentview.frame!r}; only fixed agentview cameras are supported"
     )
   out = {
-    "agentview_extrinsics": common.mujoco_camera_extrinsics(agentview.pose),
+    "agentview_extrinsics": geometry.mujoco_camera_extrinsics(agentview.pose[:3, 3], agentview.pose[:3, :3]),
     "agentview_fovy": agentview.fovy,
   }
   wrist = cameras.get(CAMERAS["wrist"][1])
@@ -96,7 +95,7 @@ def scene_cameras(model_xml: str, where: str) -> dict[str, Any]:
   hand_site = common.mjcf_relative_pose(model_xml, HAND_BODY, EEF_SITE, where)
   # robosuite's eef position is the grip site's, its orientation the hand body's.
   offset = common.pose_matrix(
-    hand_camera[:3, :3] @ common.MUJOCO_TO_OPENCV, hand_camera[:3, 3] - hand_site[:3, 3]
+    hand_camera[:3, :3] @ geometry.MUJOCO_TO_OPENCV, hand_camera[:3, 3] - hand_site[:3, 3]
   )
   out.update(eye_in_hand_offset=offset, eye_in_hand_fovy=wrist.fovy)
   return out
@@ -159,11 +158,15 @@ def _demo_names(data) -> list[str]:
 def iter_episodes(
   files: Sequence[str],
   stats: common.ConversionStats,
-  volume_bounds=DEFAULT_VOLUME_BOUNDS,
+  volume_bounds: workspaces.Bounds | None = None,
   remove_noops: bool = True,
   drop_failed: bool = True,
 ) -> Iterator[dict[str, Any]]:
-  """Yields the schema episodes of LIBERO HDF5 files (validated; see the module docstring)."""
+  """Yields the schema episodes of LIBERO HDF5 files (validated; see the module docstring).
+
+  ``volume_bounds`` None stores the bounds of each file's suite (``vdp_jax.workspaces``), named
+  by its ``bddl_file_name`` or its path.
+  """
   import h5py  # pylint: disable=import-outside-toplevel
 
   for path in files:
@@ -183,6 +186,7 @@ def iter_episodes(
         raise common.ConversionError(f"{path}: data attribute 'problem_info' has no 'language_instruction'")
       instruction = str(problem["language_instruction"]).strip()
       bddl = _attr(data, "bddl_file_name", f"{path}: data")
+      bounds = volume_bounds if volume_bounds is not None else workspaces.libero_bounds(str(bddl), path)
       image_hw = None
       for demo_name in _demo_names(data):
         where = f"{path}: data/{demo_name}"
@@ -234,12 +238,12 @@ def iter_episodes(
           # OpenGL convention (row 0 at the bottom) -> upright.
           "image_agentview": np.ascontiguousarray(obs["agentview_rgb"][keep][:, ::-1]),
           "intrinsics_agentview": np.broadcast_to(
-            common.fovy_intrinsics(cameras["agentview_fovy"], (height, width)), (kept, 3, 3)
+            geometry.fovy_intrinsics(cameras["agentview_fovy"], (height, width)), (kept, 3, 3)
           ),
           "extrinsics_agentview": np.broadcast_to(cameras["agentview_extrinsics"], (kept, 4, 4)),
           "image_wrist": np.ascontiguousarray(obs["eye_in_hand_rgb"][keep][:, ::-1]),
           "intrinsics_wrist": np.broadcast_to(
-            common.fovy_intrinsics(cameras["eye_in_hand_fovy"], (height, width)), (kept, 3, 3)
+            geometry.fovy_intrinsics(cameras["eye_in_hand_fovy"], (height, width)), (kept, 3, 3)
           ),
           "extrinsics_wrist": eye_in_hand_extrinsics(ee_pos, ee_ori, cameras["eye_in_hand_offset"]),
           "state": np.concatenate([ee_pos, ee_ori, obs["gripper_states"][keep]], axis=1),
@@ -254,7 +258,7 @@ def iter_episodes(
           "episode_metadata": {
             "file_path": os.path.abspath(path),
             "success": True,
-            "volume_bounds": np.asarray(volume_bounds, np.float32),
+            "volume_bounds": np.asarray(bounds, np.float32),
             "episode_id": demo_name,
             "bddl_file_name": str(bddl),
           },
@@ -271,7 +275,7 @@ def convert(
   *,
   dataset_name: str | None = None,
   embed_fn: rlds.EmbedFn | None = None,
-  volume_bounds=DEFAULT_VOLUME_BOUNDS,
+  volume_bounds: workspaces.Bounds | None = None,
   remove_noops: bool = True,
   drop_failed: bool = True,
   overwrite: bool = False,
@@ -283,8 +287,8 @@ def convert(
     src: an HDF5 file or a directory of them (e.g. one suite, one file per task).
     dst: dataset directory to create.
     dataset_name: TFDS name (default: from dst's basename).
-    embed_fn: text encoder (default: vdp_jax.models.text).
-    volume_bounds: stored in the episode metadata.
+    embed_fn: text encoder (default: vdp_jax.data.text).
+    volume_bounds: stored in the episode metadata (default: the suite's, see ``iter_episodes``).
     remove_noops / drop_failed: OpenVLA's no-op rule and the paper's failed-demo filter.
     overwrite: replace an existing dst.
     progress: tqdm bar over episodes.

@@ -20,6 +20,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from vdp_jax import geometry, workspaces
 from vdp_jax.convert import common, libero
 from vdp_jax.data import rlds, schema
 
@@ -68,9 +69,13 @@ def iter_episodes(
   src: str,
   stats: common.ConversionStats,
   scene: str | None = None,
-  volume_bounds=libero.DEFAULT_VOLUME_BOUNDS,
+  volume_bounds: workspaces.Bounds | None = None,
 ) -> Iterator[dict[str, Any]]:
-  """Yields schema episodes of an OpenVLA LIBERO RLDS dataset directory."""
+  """Yields schema episodes of an OpenVLA LIBERO RLDS dataset directory.
+
+  ``volume_bounds`` None stores the bounds of the LIBERO suite (``vdp_jax.workspaces``) named by
+  the dataset's name (``libero_spatial_no_noops``) or each episode's source file path.
+  """
   path = _find_dataset_dir(os.fspath(src))
   try:
     dataset = rlds.RLDSDataset(path)
@@ -108,17 +113,18 @@ def iter_episodes(
     instruction = (texts[0].decode() if isinstance(texts[0], bytes) else str(texts[0])) if len(texts) else ""
     scene_type = scene_for(dataset.name, file_path, scene)
     hw = images["agentview"].shape[1:3]
+    agentview_pose = libero.agentview_camera_to_world(scene_type)
     observation = {
       "image_agentview": images["agentview"],
       "intrinsics_agentview": np.broadcast_to(
-        common.fovy_intrinsics(libero.AGENTVIEW_FOVY, hw), (num_steps, 3, 3)
+        geometry.fovy_intrinsics(libero.AGENTVIEW_FOVY, hw), (num_steps, 3, 3)
       ),
       "extrinsics_agentview": np.broadcast_to(
-        common.mujoco_camera_extrinsics(libero.agentview_camera_to_world(scene_type)), (num_steps, 4, 4)
+        geometry.mujoco_camera_extrinsics(agentview_pose[:3, 3], agentview_pose[:3, :3]), (num_steps, 4, 4)
       ),
       "image_wrist": images["wrist"],
       "intrinsics_wrist": np.broadcast_to(
-        common.fovy_intrinsics(libero.EYE_IN_HAND_FOVY, images["wrist"].shape[1:3]), (num_steps, 3, 3)
+        geometry.fovy_intrinsics(libero.EYE_IN_HAND_FOVY, images["wrist"].shape[1:3]), (num_steps, 3, 3)
       ),
       "extrinsics_wrist": libero.eye_in_hand_extrinsics(state[:, :3], state[:, 3:6]),
       "state": state,
@@ -134,7 +140,10 @@ def iter_episodes(
       "episode_metadata": {
         "file_path": file_path or path,
         "success": True,
-        "volume_bounds": np.asarray(volume_bounds, np.float32),
+        "volume_bounds": np.asarray(
+          workspaces.libero_bounds(dataset.name, file_path) if volume_bounds is None else volume_bounds,
+          np.float32,
+        ),
         "episode_id": str(index),
         "scene": scene_type,
       },
@@ -152,7 +161,7 @@ def convert(
   dataset_name: str | None = None,
   embed_fn: rlds.EmbedFn | None = None,
   scene: str | None = None,
-  volume_bounds=libero.DEFAULT_VOLUME_BOUNDS,
+  volume_bounds: workspaces.Bounds | None = None,
   overwrite: bool = False,
   progress: bool = True,
 ) -> tuple[rlds.WriteSummary, common.ConversionStats]:
@@ -162,9 +171,9 @@ def convert(
     src: the TFDS directory (``.../libero_spatial_no_noops/1.0.0`` or its parent).
     dst: dataset directory to create.
     dataset_name: TFDS name (default: from dst's basename).
-    embed_fn: text encoder (default: vdp_jax.models.text).
+    embed_fn: text encoder (default: vdp_jax.data.text).
     scene: force the LIBERO scene type for every episode (default: from each file name).
-    volume_bounds: stored in the episode metadata.
+    volume_bounds: stored in the episode metadata (default: the suite's, see ``iter_episodes``).
     overwrite: replace an existing dst.
     progress: tqdm bar.
   """

@@ -1,7 +1,7 @@
 """Brax-style MJX tabletop environment: pure ``reset(rng)`` / ``step(state, action)``.
 
 The environment produces the observations and consumes the actions of the policy of Sec. III
-(shared/DESIGN.md conventions):
+under these conventions:
   * action (7,): delta TCP position (3, metres, each axis clipped to ``max_pos_step``), delta
     axis-angle rotation in the world frame (3, radians, norm clipped to ``max_rot_step``),
     gripper command in [-1, 1] (-1 open, +1 close; values between set a proportional finger
@@ -32,6 +32,7 @@ import numpy as np
 from brax.envs import base as brax_base
 from mujoco import mjx
 
+from vdp_jax import geometry, workspaces
 from vdp_jax.envs import perturb, render, rotations, scene
 
 State = brax_base.State
@@ -77,7 +78,7 @@ class EnvConfig:
 
 
 # Reachable TCP box (world, m): keeps the gripper above the table and inside the camera view.
-WORKSPACE = np.array([[0.15, -0.35, 0.012], [0.85, 0.35, 0.40]], np.float32)
+WORKSPACE = np.array(workspaces.MJX_TCP_BOX, np.float32)
 
 
 class TabletopEnv(brax_base.Env, abc.ABC):
@@ -92,10 +93,7 @@ class TabletopEnv(brax_base.Env, abc.ABC):
   default_episode_length: int = 100
   default_wrist_camera: bool = False
   # (2, 3) world box that the policy's voxel volume covers (metadata volume_bounds).
-  volume_bounds: tuple[tuple[float, float, float], tuple[float, float, float]] = (
-    (0.15, -0.35, -0.02),
-    (0.85, 0.35, 0.40),
-  )
+  volume_bounds: workspaces.Bounds = workspaces.MJX_TABLETOP
 
   def __init__(self, config: EnvConfig = EnvConfig()):
     self.config = config
@@ -132,7 +130,9 @@ class TabletopEnv(brax_base.Env, abc.ABC):
     m = self.mj_model
     self.camera_names = tuple(c.name for c in self.camera_specs)
     self.camera_ids = tuple(m.camera(n).id for n in self.camera_names)
-    self.intrinsics = np.stack([render.intrinsics(c.fovy, config.image_hw) for c in self.camera_specs])
+    self.intrinsics = np.stack(
+      [geometry.fovy_intrinsics(c.fovy, config.image_hw) for c in self.camera_specs]
+    ).astype(np.float32)
     self._rays = [render.pixel_rays(k, config.image_hw) for k in self.intrinsics]
     self._geom_type = np.asarray(m.geom_type)
     self.base_geom_rgb = render.geom_colors(m)
@@ -429,7 +429,8 @@ class TabletopEnv(brax_base.Env, abc.ABC):
 
   def camera_extrinsics(self, data: mjx.Data, info: dict[str, Any], perturbed: bool = True) -> jax.Array:
     """(Ncam, 4, 4) world -> camera (OpenCV), with the perturbation offsets unless not `perturbed`."""
-    mats = jnp.stack([render.extrinsics(data.cam_xpos[i], data.cam_xmat[i]) for i in self.camera_ids])
+    ids = np.asarray(self.camera_ids)
+    mats = geometry.mujoco_camera_extrinsics(data.cam_xpos[ids], data.cam_xmat[ids])
     return jnp.einsum("cij,cjk->cik", info["cam_delta"], mats) if perturbed else mats
 
   def render(self, data: mjx.Data, info: dict[str, Any]):

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vdp_jax.data import transforms
 from vdp_jax.models import tokens as tokens_lib
 
 # A non-cubic grid so that a mix-up of the X, Y, Z axes cannot go unnoticed.
@@ -180,7 +181,7 @@ def test_gripper_change_points_open_close_open(sign):
   widths = np.full(20, 0.08)  # open
   widths[5:12] = 0.03  # closed on an object from step 5, open again at step 12
   states = episode(widths, sign=sign, noise=2e-4)
-  points = tokens_lib.gripper_change_points(states)
+  points = transforms.gripper_change_points(states)
   assert points.shape == (2, 3) and points.dtype == np.float32
   np.testing.assert_allclose(points, states[[5, 12], :3])
 
@@ -191,26 +192,26 @@ def test_gripper_change_points_none():
     episode(np.full(15, 0.08), noise=1e-3),
     episode(np.full(1, 0.08)),
   ):
-    points = tokens_lib.gripper_change_points(states)
+    points = transforms.gripper_change_points(states)
     assert points.shape == (0, 3)
   # A real but small change is below the default minimum range of 0.01.
   widths = np.full(10, 0.08)
   widths[4:] = 0.075
-  assert tokens_lib.gripper_change_points(episode(widths)).shape == (0, 3)
-  assert tokens_lib.gripper_change_points(episode(widths), min_width_range=0.001).shape == (1, 3)
+  assert transforms.gripper_change_points(episode(widths)).shape == (0, 3)
+  assert transforms.gripper_change_points(episode(widths), min_width_range=0.001).shape == (1, 3)
   with pytest.raises(ValueError, match=r"states: expected \(T, 8\)"):
-    tokens_lib.gripper_change_points(np.zeros((10, 7)))
+    transforms.gripper_change_points(np.zeros((10, 7)))
 
 
 def test_pad_points():
-  points, valid = tokens_lib.pad_points(np.array([[1, 2, 3], [4, 5, 6]]), 4)
+  points, valid = transforms.pad_points(np.array([[1, 2, 3], [4, 5, 6]]), 4)
   np.testing.assert_array_equal(points, [[1, 2, 3], [4, 5, 6], [0, 0, 0], [0, 0, 0]])
   np.testing.assert_array_equal(valid, [True, True, False, False])
   assert points.dtype == np.float32 and valid.dtype == bool
-  points, valid = tokens_lib.pad_points(np.zeros((0, 3)), 3)
+  points, valid = transforms.pad_points(np.zeros((0, 3)), 3)
   assert points.shape == (3, 3) and not valid.any()
   with pytest.raises(ValueError, match="more than num_points = 1"):
-    tokens_lib.pad_points(np.zeros((2, 3)), 1)
+    transforms.pad_points(np.zeros((2, 3)), 1)
 
 
 # ----------------------------------------------------------------------- aux BCE loss

@@ -12,10 +12,13 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 from data_fixtures import TEXT_DIM, fake_embed, make_episode
 
+MICRO_BOUNDS = ((-0.1, -0.1, 0.0), (0.3, 0.3, 0.4))
 # The smallest VolumeDP that runs every code path (16x16 images, a 4^3 volume, one decoder block).
 MICRO_CONFIG = """
 from vdp_jax import presets
@@ -28,7 +31,7 @@ def get_config(arg=None):
   m.backbone.channels = 8
   m.backbone.width = 16
   m.volume.grid_shape = (4, 4, 4)
-  m.volume.bounds = ((-0.1, -0.1, 0.0), (0.3, 0.3, 0.4))
+  m.volume.bounds = {bounds!r}
   m.tokens.num_tokens = 4
   m.tokens.hidden = 8
   m.tokens.num_conv_layers = 1
@@ -61,6 +64,8 @@ def write_dataset(directory: str, num_episodes: int = 3, num_steps: int = 10) ->
     episodes = [
       make_episode(num_steps=num_steps, hw=(16, 16), cameras=("front",), seed=i) for i in range(num_episodes)
     ]
+    for episode in episodes:  # the micro config's volume (training checks the stored bounds)
+      episode["episode_metadata"]["volume_bounds"] = np.array(MICRO_BOUNDS, np.float32)
     rlds.write_episodes(episodes, path, "micro_demos", embed_fn=fake_embed)
   return path
 
@@ -68,7 +73,11 @@ def write_dataset(directory: str, num_episodes: int = 3, num_steps: int = 10) ->
 def write_config(directory: str, data: str) -> str:
   path = os.path.join(directory, "micro_config.py")
   with open(path, "w", encoding="utf-8") as f:
-    f.write(MICRO_CONFIG.format(text_dim=TEXT_DIM, data=data, cache=os.path.join(directory, "norm_stats")))
+    f.write(
+      MICRO_CONFIG.format(
+        text_dim=TEXT_DIM, data=data, cache=os.path.join(directory, "norm_stats"), bounds=MICRO_BOUNDS
+      )
+    )
   return path
 
 

@@ -172,6 +172,9 @@ def train_config(size: str = "paper") -> ml_collections.ConfigDict:
   c.data.prefetch_batches = 2
   c.data.shuffle_window_episodes = 64
   c.data.norm_stats_cache = ""  # directory of cached min/max statistics; "" = ~/.cache/vdp_jax
+  # Refuse datasets whose stored volume bounds (episode metadata) differ from model.volume.bounds:
+  # a volume over another box misses part of the scene the data was made for.
+  c.data.check_bounds = True
 
   c.optim = ml_collections.ConfigDict()
   c.optim.lr = 1e-4  # peak learning rate

@@ -33,7 +33,7 @@ from vdp_jax import checkpoint as checkpoint_lib
 from vdp_jax import geometry, trainer
 from vdp_jax import sharding as sharding_lib
 from vdp_jax.data import loader as loader_lib
-from vdp_jax.data import transforms
+from vdp_jax.data import rlds, transforms
 from vdp_jax.eval.training_eval import MJXEvaluator
 
 log = logging.getLogger("vdp_jax.train")
@@ -62,6 +62,11 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
   need(bool(paths), "data.paths", "no RLDS dataset directories; pass --config.data.paths=\"('DIR',)\"")
   for p in paths:
     need(os.path.isdir(p), "data.paths", f"{p!r} is not a directory")
+  if config.data.get("check_bounds", True):
+    try:
+      rlds.check_dataset_bounds(paths, m.volume.bounds)
+    except ValueError as err:
+      need(False, "model.volume.bounds", f"{err}; --config.data.check_bounds=False trains with them anyway")
   need(
     len(config.data.weights) in (0, len(paths)),
     "data.weights",

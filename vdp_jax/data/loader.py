@@ -188,7 +188,7 @@ class Loader:
   Example:
     loader = Loader(["/data/libero_spatial", "/data/libero_object"], LoaderConfig(batch_size=64),
                     weights=[1, 1], mesh=mesh)
-    policy = VolumeDPPolicy(config, norm_stats=loader.norm_stats())
+    policy = make_policy(config, norm_stats=loader.norm_stats())  # vdp_jax.models
     for batch in loader: ...
 
   ``start_batch=k`` starts the stream at global batch k (a resumed run passes its step), so it

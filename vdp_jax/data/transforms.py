@@ -194,7 +194,7 @@ def compute_norm_stats(dataset, cache_dir: str | os.PathLike | None = None) -> d
   Returns:
     {"action": {"min": [7], "max": [7]}, "state": {"min": [8], "max": [8]},
      "num_steps": int, "dataset_hash": str} (lists of floats; JSON-able, the format
-    ``VolumeDPPolicy(norm_stats=...)`` takes).
+    ``make_policy(config, norm_stats=...)`` takes).
   """
   cache = Path(cache_dir if cache_dir is not None else Path.home() / ".cache" / "vdp_jax" / "norm_stats")
   path = cache / f"{dataset.dataset_hash[:32]}.json"

@@ -9,7 +9,7 @@ A policy is any object with ``sample_actions(params, obs, rng) -> actions (B, ho
 taking the observation dict of the shared conventions:
     images uint8 (B, T, Ncam, H, W, 3), intrinsics (B, T, Ncam, 3, 3), extrinsics
     (B, T, Ncam, 4, 4), state (B, T, 8), language_embedding (B, D).
-A policy whose ``obs_keys`` (the keys it reads, as ``VolumeDPPolicy.obs_keys``) include ``depth``
+A policy whose ``obs_keys`` (the keys it reads, as ``Policy.obs_keys``) include ``depth``
 (the GT-depth ablation, Table IV e) also gets depth float32 (B, T, Ncam, H, W), the renderer's
 camera z in metres (0 = no hit); the env must then be built with ``EnvConfig.depth=True``.
 Wrappers around such a policy forward its ``obs_keys``.

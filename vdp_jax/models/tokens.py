@@ -8,8 +8,9 @@ distribution over voxels), and token n = sum_v W_n[v] F3d[v] (N x C), then an ML
 the tokens to the decoder width.
 
 The auxiliary supervision (last paragraph of Sec. III-B) comes from proprioception only:
-``gripper_change_points`` finds where the gripper opens/closes in an episode (host side,
-numpy, once per episode), ``pad_points`` pads them to a fixed K, ``proprio_mask`` marks the
+the data pipeline finds where the gripper opens/closes in an episode
+(``vdp_jax.data.transforms.gripper_change_points``, host side, once per episode) and pads them
+to a fixed K, ``proprio_mask`` marks the
 voxels within a radius of the end effector and of those points, and ``aux_bce_loss`` is a
 class-balanced BCE between the mask and the probability that some token selects a voxel.
 The paper says only "a binary cross-entropy loss encourages high weights in these regions
@@ -34,7 +35,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from vdp_jax import geometry
-from vdp_jax.data.transforms import gripper_change_points, gripper_opening_width, pad_points  # noqa: F401
 
 Dtype = Any
 
@@ -370,7 +370,7 @@ class ConvVolumeToken(nn.Module):
   the standard 3D-CNN encoder, and doubling the width while each layer divides the cell count
   by 8 keeps the later layers cheap and ends at the decoder width.
   The input is F3d alone, as the paper words it ("process the volumetric features"); text and
-  proprioception join the single conditioning token in the policy (``VolumeDPModel``).
+  proprioception join the single conditioning token in the policy (``VolumeDPEncoder``).
 
   Attributes:
     out_dim: token width (decoder width).

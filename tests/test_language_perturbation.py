@@ -4,8 +4,6 @@ in the same embedding space as what the policy was trained with."""
 
 from __future__ import annotations
 
-import os
-import sys
 
 import ml_collections
 import numpy as np
@@ -19,9 +17,7 @@ from vdp_jax.envs import perturb
 from vdp_jax.envs.poke_cube import PokeCube
 from vdp_jax.eval import rollout
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "tests", "data"))
-from data_fixtures import fake_embed, make_episode  # noqa: E402
+from data_fixtures import fake_embed, make_episode
 
 PARAPHRASE = perturb.Perturbation(paraphrase=True)
 

@@ -47,7 +47,7 @@ class LoaderConfig:
     worker_type: "thread" or "process" (spawned; images come back through shared-memory batch
       buffers, not pickles). Threads share one episode cache but stop scaling at about 4
       workers (the per-sample Python work holds the GIL); use processes on many-core hosts
-      (16-core H100 host: 4 threads ~560 samples/s, 16 processes ~1300 before shared buffers).
+      (BENCHMARKS.md, "Data loader").
     prefetch_batches: batches being built ahead of the consumer.
     shuffle_window_episodes: episodes whose steps are shuffled together (0: shuffle all steps of
       the dataset at once, so nearly every sample parses its episode record).

@@ -187,3 +187,43 @@ def test_maybe_save_period_and_bad_arguments(tmp_path):
     checkpoint.Checkpointer(tmp_path / "e", every=0)
   with pytest.raises(FileNotFoundError, match="no checkpoint"):
     checkpoint.read_config(tmp_path / "empty")
+
+
+def test_load_policy_restores_parameters_only_and_names_bad_directories(tmp_path):
+  """load_policy reads the EMA parameters (or the raw ones), the config and the statistics, and
+  never the optimiser state; a directory without a finished checkpoint says what it holds."""
+  import policy_reference
+
+  from vdp_jax import presets
+  from vdp_jax.models import make_policy
+
+  config = presets.train_config("tiny")
+  policy = make_policy(config.model)
+  params = policy_reference.params_for(policy)
+  ema = jax.tree.map(lambda x: x + 1.0, params)
+  # The optimiser state has a structure load_policy cannot build (no optimiser is made).
+  state = {"step": jnp.int32(7), "params": params, "opt_state": {"unknown_moments": params}, "ema_params": ema}
+  stats = {"action": {"min": [-1.0] * 7, "max": [1.0] * 7}, "state": {"min": [0.0] * 8, "max": [1.0] * 8}}
+  ckpt = checkpoint.Checkpointer(tmp_path / "run" / "checkpoints", keep_best=0, async_save=False)
+  ckpt.save(7, state, config, stats)
+  ckpt.close()
+
+  loaded, got, saved_config = checkpoint.load_policy(tmp_path / "run" / "checkpoints")
+  assert loaded.method.name == "volumedp" and loaded.norm_stats == stats
+  assert json.loads(saved_config.model.to_json()) == json.loads(config.model.to_json())  # tuples come back as lists
+  for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ema)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  _, raw, _ = checkpoint.load_policy(tmp_path / "run" / "checkpoints" / "7", use_ema=False)  # one step's dir
+  for a, b in zip(jax.tree.leaves(raw), jax.tree.leaves(params)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+  with pytest.raises(FileNotFoundError, match="does not exist"):
+    checkpoint.load_policy(tmp_path / "nowhere")
+  with pytest.raises(FileNotFoundError, match=r"no checkpoint in .*found \['checkpoints'\]"):
+    checkpoint.load_policy(tmp_path / "run")  # the workdir, not its checkpoints/
+  half = tmp_path / "half"
+  (half / "3.orbax-checkpoint-tmp-1766100000").mkdir(parents=True)
+  with pytest.raises(FileNotFoundError, match="only unfinished saves"):
+    checkpoint.load_policy(half)
+  with pytest.raises(FileNotFoundError, match=r"no checkpoint of step 9 .*\[7\]"):
+    checkpoint.load_policy(tmp_path / "run" / "checkpoints", step=9)

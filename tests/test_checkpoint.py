@@ -185,7 +185,10 @@ def test_maybe_save_period_and_bad_arguments(tmp_path):
     checkpoint.Checkpointer(tmp_path / "d", best_mode="lowest")
   with pytest.raises(ValueError, match="every >= 1"):
     checkpoint.Checkpointer(tmp_path / "e", every=0)
-  with pytest.raises(FileNotFoundError, match="no checkpoint"):
+  with pytest.raises(FileNotFoundError, match="does not exist"):
+    checkpoint.read_config(tmp_path / "empty")
+  (tmp_path / "empty").mkdir()
+  with pytest.raises(FileNotFoundError, match="no checkpoint in"):
     checkpoint.read_config(tmp_path / "empty")
 
 

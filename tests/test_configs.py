@@ -97,6 +97,10 @@ def test_validate_config_names_the_field(tmp_path):
   c = _get("mjx", "poke_cube,runlocal")
   with c.unlocked():
     c.data.paths = (str(tmp_path),)
+  with pytest.raises(ValueError, match=r"config\.data\.paths: .*not a TFDS dataset"):
+    train.validate_config(c)  # an empty directory is no dataset: its volume bounds cannot be read
+  with c.unlocked():
+    c.data.check_bounds = False
   train.validate_config(c)  # a valid config passes
   cases = [
     (("data", "cameras"), ("front", "wrist"), "config.data.cameras"),
@@ -109,6 +113,7 @@ def test_validate_config_names_the_field(tmp_path):
     bad = _get("mjx", "poke_cube,runlocal")
     with bad.unlocked():
       bad.data.paths = (str(tmp_path),)
+      bad.data.check_bounds = False
       if group == "model":
         bad.model.volume.bounds = ((0.0, 0.0, 0.0), (1.0, 1.0, -1.0))
       else:

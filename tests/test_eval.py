@@ -165,7 +165,7 @@ def test_evaluate_serves_a_checkpoint_beside_the_random_baseline(tmp_path, capsy
   (untrained) policy does not beat random."""
   from configs import mjx
   from vdp_jax import checkpoint, sharding, trainer
-  from vdp_jax.models import methods
+  from vdp_jax.models import make_policy
 
   config = mjx.get_config("poke_cube,tiny")
   with config.unlocked():
@@ -174,7 +174,7 @@ def test_evaluate_serves_a_checkpoint_beside_the_random_baseline(tmp_path, capsy
     "action": {"min": [-0.02] * 3 + [0.0, 0.0, -0.15, 1.0], "max": [0.02] * 3 + [0.0, 0.0, 0.15, 1.0]},
     "state": {"min": [0.0] * 8, "max": [1.0] * 8},
   }
-  policy = methods.make_policy(config.model, norm_stats=stats)
+  policy = make_policy(config.model, norm_stats=stats)
   tx, _ = trainer.make_optimizer(config)
   state, _ = trainer.init_train_state(
     policy, tx, sharding.make_mesh(jax.local_devices()[:1]), jax.random.key(0), config

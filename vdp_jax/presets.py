@@ -81,7 +81,7 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
 
   c.dtype = "float32"  # compute dtype; "bfloat16" keeps float32 master weights
 
-  # Which policy `vdp_jax.models.methods.make_policy` builds from this config:
+  # The method `vdp_jax.models.make_policy` builds (vdp_jax.models.METHODS):
   # "volumedp" (the paper), "diffusion_policy" (Chi et al.: ResNet-18 GN + spatial softmax, U-Net-1D
   # with FiLM), "dit_block_policy" (Dasari et al.: image tokens, transformer encoder, DiT decoder)
   # or "bc" (deterministic regression of the action chunk on the VolumeDP encoder).
@@ -102,7 +102,7 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
   # it as in "concat"); "multi_token": the paper.
   c.ablation.conditioning = "multi_token"  # "multi_token" | "concat" | "conv"
   # (f) no auxiliary supervision is tokens.aux_weight = 0.
-  # Baselines (vdp_jax/models/methods.py), at Diffusion Policy's image-config sizes. U-Net-1D of
+  # Baselines (vdp_jax/models/methods/baselines.py), at Diffusion Policy's image-config sizes. U-Net-1D of
   # method "diffusion_policy"; its step embedding: 256 as in DP's ConditionalUnet1D default and
   # robomimic / DROID (DP's hybrid image yaml uses 128).
   c.unet = ml_collections.ConfigDict()

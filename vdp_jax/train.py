@@ -65,6 +65,8 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
   if config.data.get("check_bounds", True):
     try:
       rlds.check_dataset_bounds(paths, m.volume.bounds)
+    except FileNotFoundError as err:
+      need(False, "data.paths", str(err))
     except ValueError as err:
       need(False, "model.volume.bounds", f"{err}; --config.data.check_bounds=False trains with them anyway")
   need(

@@ -110,7 +110,8 @@ class MJXEvaluator:
       f"{k}_{c}" for c in self.env.camera_names for k in ("image", "intrinsics", "extrinsics")
     ]
     history = {k: jnp.repeat(state.obs[k][:, None], self.eval_config.num_frames, axis=1) for k in keys}
-    obs = rollout.policy_observation(self.env, history, self.text[None])
+    # On the host: params may be replicated over a mesh, and host arrays go wherever they are.
+    obs = jax.device_get(rollout.policy_observation(self.env, history, self.text[None]))
     weights = np.asarray(jax.device_get(self.policy.token_weights(params, obs)))[0]  # (N, X, Y, Z)
     if weights.ndim != 4:  # image-representation ablation: (N, V, h, w), not a volume
       return None

@@ -28,16 +28,16 @@ module = importlib.util.module_from_spec(spec); spec.loader.exec_module(module)
 out = {{}}
 for method in {methods!r}:
   workdir = os.path.join({workdir!r}, method)
-  for total in ({stops}):
-    config = module.get_config()
-    with config.unlocked():
-      config.model.method = method
-      config.batch_size = 8
-      config.total_steps = total
-      config.checkpoint.every = 2
-      config.checkpoint.async_save = False
-    result = train.train(config, workdir)
-    assert result["step"] == total, result
+  config = module.get_config()
+  with config.unlocked():
+    config.model.method = method
+    config.batch_size = 8
+    config.total_steps = 4
+    config.checkpoint.every = 2
+    config.checkpoint.async_save = False
+  for stop in ({stops}):  # a stop before total_steps, then a resume: the schedule stays the run's
+    result = train.train(config, workdir, stop_at_step=stop)
+    assert result["step"] == stop, result
   rows = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
   out[method] = {{row["step"]: row["train/loss"] for row in rows}}
 print("LOSSES " + json.dumps(out))

@@ -16,6 +16,7 @@ float32 (H, W) camera z in metres as the renderer computes it (0 = no hit), pixe
 
 from __future__ import annotations
 
+import os
 import time
 import types
 from typing import Any, Callable, Iterator
@@ -183,6 +184,9 @@ def run(args: types.SimpleNamespace) -> dict[str, Any]:
   "seconds"}."""
   if args.episodes < 1:
     cli.usage_error(PROG, f"--episodes must be >= 1, got {args.episodes}")
+  if os.path.exists(args.dst) and not args.overwrite:
+    # Before the env compiles: the writer would refuse only after the first batch of rollouts.
+    cli.usage_error(PROG, f"--dst {args.dst} exists; pass --overwrite to replace it")
   from vdp_jax.data import rlds  # the data writer (TFDS / array_record) only when writing
 
   wrist = {"default": None, "on": True, "off": False}[args.wrist_camera]
@@ -197,6 +201,7 @@ def run(args: types.SimpleNamespace) -> dict[str, Any]:
     overwrite=args.overwrite,
     description=f"Scripted-expert demonstrations of vdp_jax.envs {args.task}: {env.instruction}",
     extra_info={"task": args.task, "image_size": args.image_size, "seed": args.seed},
+    log_fn=print,
   )
   print(f"wrote {args.episodes} episodes to {args.dst} in {time.time() - t0:.1f}s: {summary}")
   return {"summary": summary, "seconds": time.time() - t0}

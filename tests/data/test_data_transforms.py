@@ -47,11 +47,12 @@ def test_norm_stats_match_numpy_and_are_cached(tmp_path):
   np.testing.assert_allclose(stats["action"]["min"], actions.min(0), rtol=1e-6)
   np.testing.assert_allclose(stats["state"]["max"], states.max(0), rtol=1e-6)
   assert stats["num_steps"] == 21
-  cached = tmp_path / "cache" / f"{dataset.dataset_hash[:32]}.json"
+  cached = tmp_path / "cache" / f"{dataset.fingerprint()[:32]}.json"
   assert json.loads(cached.read_text()) == stats
 
   class NoReads:
     dataset_hash = dataset.dataset_hash
+    fingerprint = dataset.fingerprint
 
     def __len__(self):
       return 3

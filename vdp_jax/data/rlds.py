@@ -9,17 +9,24 @@ lets ``tfds.folder_dataset.write_metadata`` produce the metadata. Reading parses
 TFDS's numpy ``ExampleParserNp``; datasets built elsewhere in TFRecord format (e.g. OpenVLA's
 RLDS) are read through a plain TFRecord framing reader.
 
-Writing is atomic: everything goes to a hidden temporary directory next to ``dst`` that is
-renamed to ``dst`` only when complete, so a crash or a bad episode leaves no half-written
-dataset.
+Writing is atomic: everything goes to a hidden staging directory next to ``dst``
+(``.<name>.incomplete-<token>``) that is renamed to ``dst`` only when complete, so a crash or a bad
+episode leaves no half-written dataset. A writer that is killed (SIGKILL, power loss) leaves its
+staging directory behind; the next write to the same ``dst`` removes it (``remove_stale_staging``).
+
+Reading checks what the writer checks on the way in: every float per-step array is finite (a
+dataset written elsewhere or by an older writer may hold NaN), and a damaged or truncated shard is
+reported with the dataset directory and the shard file (``DatasetError``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import hashlib
 import io
 import json
+import logging
 import os
 import re
 import shutil
@@ -44,6 +51,18 @@ _METADATA_FILE = "metadata.json"
 _BOUNDS_KEY = "volume_bounds"
 # Stored bounds are float32; a configured box matches them to this absolute tolerance (metres).
 _BOUNDS_ATOL = 1e-6
+# What to do about a dataset whose files are damaged, and about one that holds non-finite values.
+_REDO = "convert or collect the dataset again (or restore its files from a copy)"
+_REDO_NON_FINITE = "fix the source data and convert or collect the dataset again"
+# Bytes of the start and of the end of each file that ``RLDSDataset.fingerprint`` hashes.
+_FINGERPRINT_BLOCK = 1 << 16
+
+log = logging.getLogger(__name__)
+
+
+class DatasetError(ValueError):
+  """A dataset directory cannot be read (a shard missing, damaged or truncated); the message names
+  the directory, the file and what to do."""
 
 
 def default_embed_fn() -> EmbedFn:
@@ -125,6 +144,80 @@ def _remove_tree(path: Path) -> None:
   shutil.rmtree(path, ignore_errors=True)
 
 
+def _staging_pattern(dst: Path) -> re.Pattern:
+  """Names the writer gives its files beside ``dst``: the staging directory (``incomplete``), the
+  replaced dataset while it is deleted (``old``) and the lock a live writer holds (``writer``)."""
+  return re.compile(rf"\.{re.escape(dst.name)}\.(incomplete|old|writer)-([0-9a-f]+)(\.lock)?")
+
+
+def _lock_is_free(lock: Path) -> bool:
+  """Whether no process holds the writer lock ``lock`` (the kernel drops it when its holder dies,
+  SIGKILL included, so a free lock means its writer has stopped)."""
+  try:
+    fd = os.open(lock, os.O_RDWR)
+  except FileNotFoundError:
+    return True
+  try:
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+  except BlockingIOError:
+    return False
+  finally:
+    os.close(fd)  # also releases a lock taken here
+  return True
+
+
+def remove_stale_staging(dst: str | os.PathLike, log_fn: Callable[[str], None] | None = None) -> list[str]:
+  """Removes what writers of ``dst`` that stopped without cleaning up left beside it.
+
+  A writer holds ``.<name>.writer-<token>.lock`` while it stages ``.<name>.incomplete-<token>``, so
+  a staging directory whose lock is free (or that has none: older writers took no lock) belongs to
+  no running writer and is removed. A ``.<name>.old-<token>`` directory (the dataset an
+  overwrite replaced, renamed away just before the new one is renamed in) is removed when ``dst``
+  exists; without ``dst`` it is the only copy of the previous dataset and is kept, and the message
+  says so.
+
+  Args:
+    dst: the dataset directory a writer is about to create.
+    log_fn: called with one line saying what was removed (or kept); default: a logging warning.
+
+  Returns:
+    The removed paths.
+  """
+  dst = Path(dst).absolute()
+  if not dst.parent.is_dir():
+    return []
+  pattern = _staging_pattern(dst)
+  tokens: dict[str, set[str]] = {}
+  for name in os.listdir(dst.parent):
+    match = pattern.fullmatch(name)
+    if match and (match.group(1) == "writer") == bool(match.group(3)):
+      tokens.setdefault(match.group(2), set()).add(match.group(1))
+  removed, kept = [], []
+  for token, kinds in sorted(tokens.items()):
+    lock = dst.parent / f".{dst.name}.writer-{token}.lock"
+    if not _lock_is_free(lock):
+      continue  # a writer of this dst is running now
+    stale = [dst.parent / f".{dst.name}.incomplete-{token}"] if "incomplete" in kinds else []
+    if "old" in kinds:
+      (stale if dst.exists() else kept).append(dst.parent / f".{dst.name}.old-{token}")
+    for path in stale:
+      _remove_tree(path)
+    removed += stale
+    lock.unlink(missing_ok=True)
+  if removed or kept:
+    plural = "y" if len(removed) == 1 else "ies"
+    message = f"{dst}: removed {len(removed)} staging director{plural} left by a writer that stopped"
+    if removed:
+      message += f" ({', '.join(p.name for p in removed)})"
+    if kept:
+      message += (
+        f"; kept {', '.join(str(p) for p in kept)}: the previous dataset, renamed away by an overwrite that "
+        f"stopped before the new one was in place (rename it back to {dst.name} or delete it)"
+      )
+    (log_fn or log.warning)(message)
+  return [str(p) for p in removed]
+
+
 def write_episodes(
   episodes: Iterable[Mapping[str, Any]],
   dst: str | os.PathLike,
@@ -137,6 +230,7 @@ def write_episodes(
   description: str = "",
   extra_info: Mapping[str, Any] | Callable[[], Mapping[str, Any]] | None = None,
   progress: bool = False,
+  log_fn: Callable[[str], None] | None = None,
 ) -> WriteSummary:
   """Validates and writes episodes as a TFDS RLDS dataset directory ``dst`` (atomically).
 
@@ -155,14 +249,17 @@ def write_episodes(
     extra_info: JSON-able facts stored in metadata.json, or a function returning them that is
       called after the last episode (e.g. a converter's counts, final only then).
     progress: show a tqdm bar over episodes.
+    log_fn: called with the one line saying which staging directories of an earlier writer of
+      ``dst`` that stopped were removed (``remove_stale_staging``); default: a logging warning.
 
   Returns:
     A ``WriteSummary``.
 
   Raises:
-    schema.SchemaError: an episode does not match the schema, or its layout (cameras, image
-      sizes, depth, text width, metadata keys) differs from the first episode's; the message
-      names the episode, the file it came from and the key.
+    schema.SchemaError: an episode does not match the schema (a non-finite state, action,
+      camera matrix, depth, embedding, reward or discount included), or its layout (cameras,
+      image sizes, depth, text width, metadata keys) differs from the first episode's; the
+      message names ``dst``, the episode, the file it came from, the key and the step.
     FileExistsError: ``dst`` exists and ``overwrite`` is False.
     ValueError: no episodes.
   """
@@ -182,10 +279,17 @@ def write_episodes(
   if dst.exists() and not overwrite:
     raise FileExistsError(f"dst {dst} exists; pass overwrite=True to replace it")
   dst.parent.mkdir(parents=True, exist_ok=True)
-  tmp = dst.parent / f".{dst.name}.incomplete-{uuid.uuid4().hex[:8]}"
-  tmp.mkdir()
+  remove_stale_staging(dst, log_fn)
+  token = uuid.uuid4().hex[:8]
+  # The lock is taken before the staging directory exists, so no other writer's
+  # remove_stale_staging ever sees this one's staging directory without a held lock.
+  lock = dst.parent / f".{dst.name}.writer-{token}.lock"
+  lock_fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+  fcntl.flock(lock_fd, fcntl.LOCK_EX)
+  tmp = dst.parent / f".{dst.name}.incomplete-{token}"
   embed = _EmbeddingCache(embed_fn)
   try:
+    tmp.mkdir()
     iterator: Iterable = episodes
     if progress:
       from tqdm import tqdm  # pylint: disable=import-outside-toplevel
@@ -200,7 +304,7 @@ def write_episodes(
     lengths: list[int] = []
     bounds: list[list[list[float]]] = []  # distinct episode_metadata/volume_bounds, first seen first
     for index, raw in enumerate(iterator):
-      where = f"{dataset_name} episode {index}"
+      where = f"writing {dst}: episode {index}"
       episode = _prepare(raw, where, embed)
       if signature is None:
         signature = schema.episode_signature(episode)
@@ -269,7 +373,7 @@ def write_episodes(
       metadata=tfds.core.MetadataDict(info),
     )
     if dst.exists():
-      trash = dst.parent / f".{dst.name}.old-{uuid.uuid4().hex[:8]}"
+      trash = dst.parent / f".{dst.name}.old-{token}"
       os.rename(dst, trash)
       os.rename(tmp, dst)
       _remove_tree(trash)
@@ -278,6 +382,9 @@ def write_episodes(
   except BaseException:
     _remove_tree(tmp)
     raise
+  finally:
+    lock.unlink(missing_ok=True)
+    os.close(lock_fd)
   return WriteSummary(
     path=str(dst),
     num_episodes=sum(shard_lengths),
@@ -386,6 +493,9 @@ class RLDSDataset:
   ``raw(i)`` returns the parsed record: numpy arrays stacked over steps, images still as
   encoded bytes (object arrays), strings as bytes, so a loader decodes only the frames it uses.
   ``episode(i)`` returns the full in-memory schema dict with decoded images.
+
+  Raises (at opening, or in ``raw`` for damage inside a file):
+    DatasetError: a shard file is missing, damaged or truncated; naming the directory and the file.
   """
 
   def __init__(self, path: str | os.PathLike, split: str = SPLIT):
@@ -400,16 +510,35 @@ class RLDSDataset:
     self.features = builder.info.features
     if split not in builder.info.splits:
       raise ValueError(f"{self.path}: no split {split!r}; has {list(builder.info.splits)}")
-    files = [str(p) for p in builder.info.splits[split].filepaths]
+    self.files = [str(p) for p in builder.info.splits[split].filepaths]
+    self._shard_starts = np.cumsum([0] + list(builder.info.splits[split].shard_lengths))
     self.file_format = builder.info.file_format.value if builder.info.file_format else "tfrecord"
+    if self.file_format not in ("array_record", "tfrecord"):
+      raise ValueError(f"{self.path}: unsupported file format {self.file_format!r}")
+    for file in self.files:
+      if not os.path.exists(file):
+        raise DatasetError(f"{self.path}: shard file {os.path.basename(file)} is missing; {_REDO}")
     if self.file_format == "array_record":
       from array_record.python import array_record_data_source  # pylint: disable=import-outside-toplevel
 
-      self._source = array_record_data_source.ArrayRecordDataSource(files)
-    elif self.file_format == "tfrecord":
-      self._source = _ConcatSource([TFRecordFile(f) for f in files])
+      try:
+        self._source = array_record_data_source.ArrayRecordDataSource(self.files)
+      except Exception as e:  # Riegeli raises RuntimeError or ValueError on a damaged file
+        # Opening every file alone finds the damaged one (the error does not name it).
+        for file in self.files:
+          try:
+            array_record_data_source.ArrayRecordDataSource([file])
+          except Exception as file_error:  # pylint: disable=broad-exception-caught
+            raise self._shard_error(file, file_error) from e
+        raise DatasetError(f"{self.path}: cannot open the shard files: {e}; {_REDO}") from e
     else:
-      raise ValueError(f"{self.path}: unsupported file format {self.file_format!r}")
+      sources = []
+      for file in self.files:
+        try:
+          sources.append(TFRecordFile(file))
+        except ValueError as e:
+          raise self._shard_error(file, e) from e
+      self._source = _ConcatSource(sources)
     self._parser = example_parser.ExampleParserNp(self.features.get_serialized_info())
     metadata_path = os.path.join(self.path, _METADATA_FILE)
     self.metadata: dict[str, Any] = {}
@@ -422,9 +551,24 @@ class RLDSDataset:
   def __len__(self) -> int:
     return len(self._source)
 
+  def _shard_error(self, file: str, error: Exception) -> DatasetError:
+    size = os.path.getsize(file) if os.path.exists(file) else 0
+    message = str(error).strip() or type(error).__name__
+    return DatasetError(
+      f"{self.path}: shard file {os.path.basename(file)} ({size} bytes) is damaged or truncated "
+      f"({message}); {_REDO}"
+    )
+
+  def shard_of(self, index: int) -> str:
+    """The shard file that holds episode ``index``."""
+    return self.files[int(np.searchsorted(self._shard_starts, index, side="right") - 1)]
+
   @property
   def dataset_hash(self) -> str:
-    """Content hash (from the writer) or, for foreign datasets, a hash of info + file sizes."""
+    """What the dataset holds: the writer's hash of its records, or, for datasets written
+    elsewhere, a hash of dataset_info.json and the file names and sizes. Identifies the data
+    (stored with statistics and checkpoints); it does not change when a file is damaged later,
+    for which see ``fingerprint``."""
     if "dataset_hash" in self.metadata:
       return self.metadata["dataset_hash"]
     digest = hashlib.sha256()
@@ -432,6 +576,38 @@ class RLDSDataset:
       digest.update(f.read())
     for name in sorted(os.listdir(self.path)):
       digest.update(f"{name}:{os.path.getsize(os.path.join(self.path, name))}".encode())
+    return digest.hexdigest()
+
+  def fingerprint(self) -> str:
+    """A hash that changes whenever a file of the dataset changes: the key of cached statistics.
+
+    Hashes ``dataset_hash`` and, for every file in the directory, its name, size, mtime and ctime
+    (ns) and the first and last 64 KiB of its bytes. A truncated file changes its size; any write
+    to a file, even one that keeps its size and sets its mtime back (``touch -r``, ``cp -p``,
+    ``rsync -t``), changes its ctime, which no user call can set back; the content blocks cover
+    file systems whose timestamps are coarse. A copy of the dataset elsewhere has new ctimes,
+    so its statistics are computed once more (a miss, never a stale hit). Not covered: bytes
+    that change with no write at all (bit rot inside a file); reading such a record fails with
+    the shard's ``DatasetError``.
+
+    Cost, measured on a 2-core box (page cache warm): 0.2 ms for a 0.7 MB, 4-file dataset and
+    0.5 ms for a 260 MB, 6-file one, against 190 ms for a full sha256 of the latter (1.4 GB/s)
+    and 660 ms for its statistics. A full content hash would cost about a third of the
+    computation the cache saves, and on a cold disk or a network file system a full read of
+    the dataset each time it is opened, so it is not used.
+    """
+    digest = hashlib.sha256(self.dataset_hash.encode())
+    for name in sorted(os.listdir(self.path)):
+      file = os.path.join(self.path, name)
+      if not os.path.isfile(file):
+        continue
+      stat = os.stat(file)
+      digest.update(f"\0{name}:{stat.st_size}:{stat.st_mtime_ns}:{stat.st_ctime_ns}".encode())
+      with open(file, "rb") as f:
+        digest.update(f.read(_FINGERPRINT_BLOCK))
+        if stat.st_size > _FINGERPRINT_BLOCK:
+          f.seek(max(_FINGERPRINT_BLOCK, stat.st_size - _FINGERPRINT_BLOCK))
+          digest.update(f.read(_FINGERPRINT_BLOCK))
     return digest.hexdigest()
 
   def volume_bounds(self) -> list[tuple[np.ndarray, int]]:
@@ -456,13 +632,34 @@ class RLDSDataset:
     return found
 
   def raw(self, index: int) -> dict[str, Any]:
-    """Parsed record ``index`` (see class docstring)."""
+    """Parsed record ``index`` (see class docstring).
+
+    Raises:
+      DatasetError: the record's shard is damaged (naming the shard file).
+      schema.SchemaError: a float per-step array (state, action, camera matrices, depth,
+        embedding, reward, discount) holds a non-finite value; naming the dataset, episode, key
+        and step. Training on it would give NaN statistics and a policy that outputs NaN.
+    """
     if not 0 <= index < len(self):
       raise IndexError(f"{self.path}: episode index {index} out of range [0, {len(self)})")
     try:
-      return self._parser.parse_example(self._source[index])
+      record = self._source[index]
+    except Exception as e:  # Riegeli raises RuntimeError or ValueError inside a damaged file
+      raise self._shard_error(self.shard_of(index), e) from e
+    try:
+      parsed = self._parser.parse_example(record)
     except Exception as e:  # the parser raises several types for corrupt records
-      raise ValueError(f"{self.path}: episode {index}: cannot parse record: {e}") from e
+      raise DatasetError(
+        f"{self.path}: episode {index} (shard file {os.path.basename(self.shard_of(index))}): "
+        f"cannot parse record: {e}; {_REDO}"
+      ) from e
+    file_path = _as_str(parsed.get("episode_metadata", {}).get("file_path", b""))
+    schema.check_finite_steps(
+      parsed["steps"],
+      f"{self.path}: episode {index}" + (f" ({file_path})" if file_path else ""),
+      hint=f"; {_REDO_NON_FINITE}",
+    )
+    return parsed
 
   def episode(self, index: int, decode_images: bool = True) -> dict[str, Any]:
     """Episode ``index`` in the in-memory schema (images decoded unless decode_images=False)."""

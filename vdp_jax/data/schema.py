@@ -95,13 +95,45 @@ def _check_array(
   }
   if not kinds[dtype_kind]:
     raise _shape_error(where, key, expected, array)
-  if finite and not np.all(np.isfinite(array)):
-    bad = np.argwhere(~np.isfinite(array))[0]
-    raise SchemaError(
-      f"{where}: key {key!r}: non-finite value at index {tuple(int(i) for i in bad)} "
-      f"(step {int(bad[0])}): {array[tuple(bad)]}"
-    )
+  if finite:
+    check_finite(where, key, array)
   return array
+
+
+def check_finite(where: str, key: str, array: np.ndarray, hint: str = "") -> None:
+  """Raises a SchemaError naming ``where``, ``key``, the step (index 0) and the index of the first
+  non-finite value of a per-step (T, ...) array, followed by ``hint`` (what to do)."""
+  array = np.asarray(array)
+  if array.dtype.kind not in "fc" or np.isfinite(array).all():
+    return
+  bad = np.argwhere(~np.isfinite(array))[0]
+  raise SchemaError(
+    f"{where}: key {key!r}: non-finite value at index {tuple(int(i) for i in bad)} "
+    f"(step {int(bad[0])}): {array[tuple(bad)]}{hint}"
+  )
+
+
+def finite_step_keys(steps: Mapping[str, Any]) -> list[str]:
+  """The keys (``steps/...`` paths) of an episode's float per-step arrays that must be finite:
+  action, state, camera matrices, depth, text embedding, reward and discount."""
+  keys = [f"steps/{k}" for k in ("action", "language_embedding", *_STEP_SCALARS) if k in steps]
+  observation = steps.get("observation", {})
+  keys += [
+    f"steps/observation/{k}"
+    for k in sorted(observation)
+    if k == "state" or k.startswith(("intrinsics_", "extrinsics_", "depth_"))
+  ]
+  return keys
+
+
+def check_finite_steps(steps: Mapping[str, Any], where: str, hint: str = "") -> None:
+  """``check_finite`` on every key of ``finite_step_keys(steps)``: what a reader or the statistics
+  run on a stored episode (``steps`` as parsed, stacked over steps)."""
+  for key in finite_step_keys(steps):
+    node: Any = steps
+    for part in key.split("/")[1:]:
+      node = node[part]
+    check_finite(where, key, node, hint)
 
 
 def validate_episode(episode: Mapping[str, Any], where: str = "episode") -> dict[str, Any]:
@@ -165,6 +197,7 @@ def validate_episode(episode: Mapping[str, Any], where: str = "episode") -> dict
       _get(episode, f"steps/observation/intrinsics_{cam}", where),
       (T, 3, 3),
       "float",
+      finite=True,
     )
     E = _check_array(
       where,
@@ -172,6 +205,7 @@ def validate_episode(episode: Mapping[str, Any], where: str = "episode") -> dict
       _get(episode, f"steps/observation/extrinsics_{cam}", where),
       (T, 4, 4),
       "float",
+      finite=True,
     )
     try:
       geometry.check_camera(
@@ -186,7 +220,12 @@ def validate_episode(episode: Mapping[str, Any], where: str = "episode") -> dict
     out_obs[f"extrinsics_{cam}"] = E.astype(np.float32)
     if f"depth_{cam}" in observation:
       depth = _check_array(
-        where, f"steps/observation/depth_{cam}", observation[f"depth_{cam}"], (T,) + image.shape[1:3], "float"
+        where,
+        f"steps/observation/depth_{cam}",
+        observation[f"depth_{cam}"],
+        (T,) + image.shape[1:3],
+        "float",
+        finite=True,  # no hit is 0, never inf or NaN
       )
       out_obs[f"depth_{cam}"] = depth.astype(np.float32)
   out_obs["state"] = _check_array(

@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -180,27 +181,69 @@ def _episode_minmax(raw: Mapping[str, Any]) -> dict[str, tuple[np.ndarray, np.nd
   }
 
 
+# Statistics keys and the episode keys they come from.
+_STATS_KEYS = {"action": "steps/action", "state": "steps/observation/state"}
+
+
+def _stats_cache_key(dataset) -> str:
+  """``dataset.fingerprint()`` where the dataset has one (RLDSDataset: changes with any file),
+  else its ``dataset_hash``."""
+  fingerprint = getattr(dataset, "fingerprint", None)
+  return fingerprint() if callable(fingerprint) else dataset.dataset_hash
+
+
+def check_norm_stats(stats: Mapping[str, Any], where: str) -> None:
+  """Raises ValueError naming ``where`` and the key unless ``stats`` holds finite action and state
+  min / max lists of matching lengths (a NaN there passes every later check and makes the policy
+  output NaN)."""
+  for key in _STATS_KEYS:
+    try:
+      low = np.asarray(stats[key]["min"], np.float64)
+      high = np.asarray(stats[key]["max"], np.float64)
+    except (KeyError, TypeError, ValueError) as e:
+      raise ValueError(f"{where}: key '{key}': expected {{'min': [...], 'max': [...]}}; got {e!r}") from e
+    if low.ndim != 1 or low.shape != high.shape:
+      raise ValueError(f"{where}: key '{key}': min {low.shape} and max {high.shape} must be equal 1-D")
+    for side, values in (("min", low), ("max", high)):
+      if not np.isfinite(values).all():
+        raise ValueError(f"{where}: key '{key}/{side}': non-finite values {values.tolist()}")
+
+
 def compute_norm_stats(dataset, cache_dir: str | os.PathLike | None = None) -> dict[str, Any]:
   """Min/max of actions and states over a dataset (maps them to [-1, 1] in the policy).
 
   Computed once and cached as JSON under ``cache_dir`` (default ``~/.cache/vdp_jax/norm_stats``)
-  keyed by the dataset's content hash, so a changed dataset never reuses stale statistics.
+  keyed by the dataset's ``fingerprint()`` (``RLDSDataset.fingerprint``: changes when any file
+  of the dataset is rewritten, truncated or replaced), so a changed or damaged dataset never
+  reuses stale statistics. A cache file that is unreadable or holds non-finite values is
+  computed again.
 
   Args:
     dataset: a ``vdp_jax.data.rlds.RLDSDataset`` (anything with ``dataset_hash``, ``__len__``
-      and ``raw(i)`` returning stacked ``steps/action`` and ``steps/observation/state``).
-    cache_dir: where to keep ``<hash>.json``; None for the default.
+      and ``raw(i)`` returning stacked ``steps/action`` and ``steps/observation/state``;
+      ``fingerprint()`` and ``path`` are used where present).
+    cache_dir: where to keep ``<key>.json``; None for the default.
 
   Returns:
     {"action": {"min": [7], "max": [7]}, "state": {"min": [8], "max": [8]},
      "num_steps": int, "dataset_hash": str} (lists of floats; JSON-able, the format
     ``make_policy(config, norm_stats=...)`` takes).
+
+  Raises:
+    schema.SchemaError: an action or state is not finite; naming the dataset, episode, key and
+      step (``RLDSDataset.raw`` raises it first for every float key).
   """
   cache = Path(cache_dir if cache_dir is not None else Path.home() / ".cache" / "vdp_jax" / "norm_stats")
-  path = cache / f"{dataset.dataset_hash[:32]}.json"
+  path = cache / f"{_stats_cache_key(dataset)[:32]}.json"
   if path.exists():
-    with open(path, encoding="utf-8") as f:
-      return json.load(f)
+    try:
+      with open(path, encoding="utf-8") as f:
+        cached = json.load(f)
+      check_norm_stats(cached, str(path))
+      return cached
+    except ValueError as e:  # json.JSONDecodeError is a ValueError
+      logging.getLogger(__name__).warning("%s: computing the statistics again (cache file unusable: %s)", path, e)
+  name = getattr(dataset, "path", type(dataset).__name__)
   low: dict[str, np.ndarray] = {}
   high: dict[str, np.ndarray] = {}
   num_steps = 0
@@ -208,6 +251,14 @@ def compute_norm_stats(dataset, cache_dir: str | os.PathLike | None = None) -> d
     raw = dataset.raw(index)
     num_steps += len(raw["steps"]["action"])
     for key, (lo, hi) in _episode_minmax(raw).items():
+      if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        values = raw["steps"]["action"] if key == "action" else raw["steps"]["observation"]["state"]
+        schema.check_finite(
+          f"{name}: episode {index}",
+          _STATS_KEYS[key],
+          values,
+          "; the min/max statistics would be NaN: fix the source data and convert or collect it again",
+        )
       low[key] = lo if key not in low else np.minimum(low[key], lo)
       high[key] = hi if key not in high else np.maximum(high[key], hi)
   stats = {
@@ -223,11 +274,13 @@ def compute_norm_stats(dataset, cache_dir: str | os.PathLike | None = None) -> d
 
 
 def merge_norm_stats(stats: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-  """Statistics of a mixture: elementwise min of mins and max of maxes."""
+  """Statistics of a mixture: elementwise min of mins and max of maxes (each must be finite)."""
   if not stats:
     raise ValueError("merge_norm_stats needs at least one statistics dict")
+  for index, item in enumerate(stats):
+    check_norm_stats(item, f"merge_norm_stats: statistics {index} (dataset_hash {item.get('dataset_hash')})")
   merged: dict[str, Any] = {}
-  for key in ("action", "state"):
+  for key in _STATS_KEYS:
     merged[key] = {
       "min": np.min([s[key]["min"] for s in stats], 0).tolist(),
       "max": np.max([s[key]["max"] for s in stats], 0).tolist(),

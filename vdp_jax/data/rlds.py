@@ -553,10 +553,10 @@ class RLDSDataset:
 
   def _shard_error(self, file: str, error: Exception) -> DatasetError:
     size = os.path.getsize(file) if os.path.exists(file) else 0
-    message = str(error).strip() or type(error).__name__
+    detail = f" ({str(error).strip()})" if str(error).strip() else ""  # Riegeli's is empty at times
     return DatasetError(
-      f"{self.path}: shard file {os.path.basename(file)} ({size} bytes) is damaged or truncated "
-      f"({message}); {_REDO}"
+      f"{self.path}: shard file {os.path.basename(file)} ({size} bytes) is damaged or truncated"
+      f"{detail}; {_REDO}"
     )
 
   def shard_of(self, index: int) -> str:

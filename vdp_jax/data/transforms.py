@@ -253,8 +253,10 @@ def compute_norm_stats(dataset, cache_dir: str | os.PathLike | None = None) -> d
     for key, (lo, hi) in _episode_minmax(raw).items():
       if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
         values = raw["steps"]["action"] if key == "action" else raw["steps"]["observation"]["state"]
+        file_path = raw.get("episode_metadata", {}).get("file_path")
+        file_path = file_path.decode("utf-8") if isinstance(file_path, bytes) else file_path
         schema.check_finite(
-          f"{name}: episode {index}",
+          f"{name}: episode {index}" + (f" ({file_path})" if file_path else ""),
           _STATS_KEYS[key],
           values,
           "; the min/max statistics would be NaN: fix the source data and convert or collect it again",

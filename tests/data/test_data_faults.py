@@ -223,7 +223,8 @@ def test_truncated_tfrecord_shard_names_dataset_and_file(tmp_path):
   rlds.write_tfrecord(dst / name, records)
   assert len(rlds.RLDSDataset(dst)) == 2
   (dst / name).write_bytes((dst / name).read_bytes()[:-10])
-  with pytest.raises(rlds.DatasetError, match=re.escape(f"{dst}: shard file {name}") + ".*truncated TFRecord"):
+  expected = re.escape(f"{dst}: shard file {name}") + ".*truncated TFRecord"
+  with pytest.raises(rlds.DatasetError, match=expected):
     rlds.RLDSDataset(dst)
 
 

@@ -40,6 +40,9 @@ import numpy as np
 from vdp_jax import geometry
 from vdp_jax.data import schema
 
+log = logging.getLogger(__name__)
+
+
 # --------------------------------------------------------------------------- trajectory level
 
 
@@ -242,7 +245,7 @@ def compute_norm_stats(dataset, cache_dir: str | os.PathLike | None = None) -> d
       check_norm_stats(cached, str(path))
       return cached
     except ValueError as e:  # json.JSONDecodeError is a ValueError
-      logging.getLogger(__name__).warning("%s: computing the statistics again (cache file unusable: %s)", path, e)
+      log.warning("%s: computing the statistics again (cache file unusable: %s)", path, e)
   name = getattr(dataset, "path", type(dataset).__name__)
   low: dict[str, np.ndarray] = {}
   high: dict[str, np.ndarray] = {}

@@ -157,6 +157,8 @@ def _lock_is_free(lock: Path) -> bool:
     fd = os.open(lock, os.O_RDWR)
   except FileNotFoundError:
     return True
+  except PermissionError:
+    return False  # another user's writer: never removed from here
   try:
     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
   except BlockingIOError:
@@ -277,7 +279,9 @@ def write_episodes(
     raise ValueError(f"episodes_per_shard must be >= 1; got {episodes_per_shard}")
   dst = Path(dst).absolute()
   if dst.exists() and not overwrite:
-    raise FileExistsError(f"dst {dst} exists; pass overwrite=True to replace it")
+    raise FileExistsError(
+      f"dst {dst} exists; pass overwrite=True (--overwrite on a command line) to replace it"
+    )
   dst.parent.mkdir(parents=True, exist_ok=True)
   remove_stale_staging(dst, log_fn)
   token = uuid.uuid4().hex[:8]
@@ -511,7 +515,10 @@ class RLDSDataset:
     if split not in builder.info.splits:
       raise ValueError(f"{self.path}: no split {split!r}; has {list(builder.info.splits)}")
     self.files = [str(p) for p in builder.info.splits[split].filepaths]
-    self._shard_starts = np.cumsum([0] + list(builder.info.splits[split].shard_lengths))
+    lengths = list(builder.info.splits[split].shard_lengths)
+    # First episode index of each file; None where dataset_info.json does not say (datasets built
+    # elsewhere), and an error names all the files.
+    self._shard_starts = np.cumsum([0] + lengths) if len(lengths) == len(self.files) else None
     self.file_format = builder.info.file_format.value if builder.info.file_format else "tfrecord"
     if self.file_format not in ("array_record", "tfrecord"):
       raise ValueError(f"{self.path}: unsupported file format {self.file_format!r}")
@@ -551,16 +558,23 @@ class RLDSDataset:
   def __len__(self) -> int:
     return len(self._source)
 
-  def _shard_error(self, file: str, error: Exception) -> DatasetError:
-    size = os.path.getsize(file) if os.path.exists(file) else 0
+  def _shard_error(self, file: str | None, error: Exception) -> DatasetError:
     detail = f" ({str(error).strip()})" if str(error).strip() else ""  # Riegeli's is empty at times
+    if file is None:
+      names = ", ".join(os.path.basename(f) for f in self.files)
+      return DatasetError(
+        f"{self.path}: one of the shard files {names} is damaged or truncated{detail}; {_REDO}"
+      )
+    size = os.path.getsize(file) if os.path.exists(file) else 0
     return DatasetError(
       f"{self.path}: shard file {os.path.basename(file)} ({size} bytes) is damaged or truncated"
       f"{detail}; {_REDO}"
     )
 
-  def shard_of(self, index: int) -> str:
-    """The shard file that holds episode ``index``."""
+  def shard_of(self, index: int) -> str | None:
+    """The shard file that holds episode ``index``; None where dataset_info.json does not say."""
+    if self._shard_starts is None:
+      return None
     return self.files[int(np.searchsorted(self._shard_starts, index, side="right") - 1)]
 
   @property
@@ -584,7 +598,7 @@ class RLDSDataset:
     Hashes ``dataset_hash`` and, for every file in the directory, its name, size, mtime and ctime
     (ns) and the first and last 64 KiB of its bytes. A truncated file changes its size; any write
     to a file, even one that keeps its size and sets its mtime back (``touch -r``, ``cp -p``,
-    ``rsync -t``), changes its ctime, which no user call can set back; the content blocks cover
+    ``rsync -t``), changes its ctime, which no file call can set back; the content blocks cover
     file systems whose timestamps are coarse. A copy of the dataset elsewhere has new ctimes,
     so its statistics are computed once more (a miss, never a stale hit). Not covered: bytes
     that change with no write at all (bit rot inside a file); reading such a record fails with
@@ -649,10 +663,9 @@ class RLDSDataset:
     try:
       parsed = self._parser.parse_example(record)
     except Exception as e:  # the parser raises several types for corrupt records
-      raise DatasetError(
-        f"{self.path}: episode {index} (shard file {os.path.basename(self.shard_of(index))}): "
-        f"cannot parse record: {e}; {_REDO}"
-      ) from e
+      shard = self.shard_of(index)
+      where = f" (shard file {os.path.basename(shard)})" if shard else ""
+      raise DatasetError(f"{self.path}: episode {index}{where}: cannot parse record: {e}; {_REDO}") from e
     file_path = _as_str(parsed.get("episode_metadata", {}).get("file_path", b""))
     schema.check_finite_steps(
       parsed["steps"],

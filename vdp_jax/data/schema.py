@@ -5,7 +5,7 @@ An episode in memory is a nested dict of per-episode stacked numpy arrays (T ste
     {"steps": {"observation": {"image_<cam>": uint8 (T, H, W, 3),       upright, un-mirrored
                                "intrinsics_<cam>": float32 (T, 3, 3),   K for that image
                                "extrinsics_<cam>": float32 (T, 4, 4),   world -> camera (OpenCV)
-                               "depth_<cam>": float32 (T, H, W),        optional, metres
+                               "depth_<cam>": float32 (T, H, W),        optional, metres, 0 = no hit
                                "state": float32 (T, 8)},                eef pos, axis-angle, gripper qpos
                "action": float32 (T, 7),         delta pos (3), delta rot (3), gripper (-1 open, +1 close)
                "language_instruction": str,      one per episode (repeated per step on disk)
@@ -14,7 +14,9 @@ An episode in memory is a nested dict of per-episode stacked numpy arrays (T ste
                "is_first" / "is_last" / "is_terminal": bool (T,)},
      "episode_metadata": {"file_path": str, "success": bool, "volume_bounds": float32 (2, 3), ...}}
 
-Camera matrices are per step so a wrist camera is handled like a fixed one. The functions
+Camera matrices are per step so a wrist camera is handled like a fixed one. Every float per-step
+array (state, action, camera matrices, depth, embedding, reward, discount) must be finite: the
+writer, the reader and the normalisation statistics check it (``check_finite_steps``). The functions
 here validate episodes against that schema (numpy, before anything is written) and build the
 matching TFDS ``FeaturesDict`` so the files are readable by ``tfds.builder_from_directory``.
 """

@@ -20,7 +20,10 @@ import json
 import logging
 import os
 import signal
+import socket
+import sys
 import threading
+import time
 from collections.abc import Mapping
 from typing import Any
 
@@ -143,6 +146,20 @@ class Checkpointer:
     )
     return out["state"], out["config"], out["norm_stats"]
 
+  def set_aside(self, step: int) -> str:
+    """Moves the unrestorable checkpoint of `step` out of the directory orbax manages, into
+    `<workdir>/corrupt_checkpoints/<step>` (kept for inspection), so that a new save of that step
+    and retention no longer see it; returns where it went."""
+    target = os.path.join(os.path.dirname(self.directory), "corrupt_checkpoints", str(step))
+    n = 1
+    while os.path.exists(target):
+      target = os.path.join(os.path.dirname(self.directory), "corrupt_checkpoints", f"{step}-{n}")
+      n += 1
+    os.makedirs(os.path.dirname(target), exist_ok=True)
+    os.rename(os.path.join(self.directory, str(step)), target)
+    self.manager.reload()
+    return target
+
   def wait(self) -> None:
     """Blocks until the async save in flight (if any) is committed."""
     self.manager.wait_until_finished()
@@ -179,6 +196,26 @@ def _missing_checkpoint_error(directory: str) -> FileNotFoundError:
     f"no checkpoint in {directory} (expected step directories such as 1000/ with state/, config/ and "
     f"norm_stats/ inside, as <workdir>/checkpoints holds; found {entries[:5] or 'nothing'})"
   )
+
+
+def _flatten(tree: Any, prefix: str) -> dict[str, Any]:
+  if isinstance(tree, Mapping):
+    out = {}
+    for key, value in tree.items():
+      out.update(_flatten(value, f"{prefix}.{key}" if prefix else str(key)))
+    return out
+  return {prefix: tree}
+
+
+def config_changes(saved: Mapping[str, Any], new: Mapping[str, Any], prefix: str = "") -> tuple[list[str], list[str]]:
+  """(fields whose value differs, fields only one side has) between two config dicts, each as
+  ``"model.decoder.width: 32 -> 64"``; tuples and lists compare equal (JSON keeps lists only)."""
+  a = _flatten(json.loads(json.dumps(saved, default=str)), prefix)
+  b = _flatten(json.loads(json.dumps(new, default=str)), prefix)
+  changed = [f"{k}: {a[k]!r} -> {b[k]!r}" for k in sorted(a.keys() & b.keys()) if a[k] != b[k]]
+  one_side = [f"{k}: {a[k]!r} -> (absent)" for k in sorted(a.keys() - b.keys())]
+  one_side += [f"{k}: (absent) -> {b[k]!r}" for k in sorted(b.keys() - a.keys())]
+  return changed, one_side
 
 
 def read_config(
@@ -252,35 +289,216 @@ def load_policy(directory: str | os.PathLike, step: int | None = None, use_ema: 
 
 
 class PreemptionGuard:
-  """Turns SIGTERM (and SIGINT, optionally) into a flag the training loop polls.
+  """Turns SIGTERM and SIGINT (Ctrl-C) into a flag the training loop polls; a second one exits at once.
 
-  The handler only sets a flag: saving from inside a signal handler could interrupt orbax or a
-  jitted computation halfway. `requested` is checked after each step; the loop then saves and
-  returns. Previous handlers are restored on exit.
+  The first signal only sets `requested`: saving from inside a signal handler could interrupt orbax
+  or a jitted computation halfway, so the loop finishes its step, saves and returns. A second signal
+  ends the process on the spot (status 128 + signal number, one line on stderr, no traceback): orbax
+  commits a checkpoint by renaming a finished temporary directory, so the save in flight is lost but
+  the last finished checkpoint stays intact, as after SIGKILL.
+
+  Python runs signal handlers in the main thread between bytecodes, which can be minutes late while
+  it waits in XLA (compiling, or blocked on a step). So the signals are watched through
+  `signal.set_wakeup_fd`, which the interpreter's C-level handler writes to the moment a signal
+  arrives, by a thread that counts them. Handlers and the wakeup fd are restored on exit; outside
+  the main thread the guard does nothing (signals can only be handled there).
   """
 
-  def __init__(self, signals=(signal.SIGTERM,)):
-    self.signals = tuple(signals)
+  def __init__(self, signals=(signal.SIGTERM, signal.SIGINT)):
+    self.signals = tuple(int(s) for s in signals)
     self._event = threading.Event()
     self._previous: dict[int, Any] = {}
+    self._previous_fd: int | None = None
+    self._pair: tuple[socket.socket, socket.socket] | None = None
+    self._thread: threading.Thread | None = None
     self.received: int | None = None
-
-  def _handle(self, signum, frame):  # pylint: disable=unused-argument
-    self.received = signum
-    self._event.set()
-    log.warning("received signal %d: saving a checkpoint after this step, then exiting", signum)
 
   @property
   def requested(self) -> bool:
     return self._event.is_set()
 
+  @property
+  def name(self) -> str:
+    """The name of the signal received (``SIGINT``), or "" before any."""
+    return signal.Signals(self.received).name if self.received is not None else ""
+
+  def _handle(self, signum, frame):  # pylint: disable=unused-argument
+    # The watcher thread does the work; this Python-level handler only has to exist, since the
+    # interpreter writes to the wakeup fd for signals that have one.
+    pass
+
+  def _received(self, signum: int) -> None:
+    if self._event.is_set():
+      name = signal.Signals(signum).name
+      os.write(
+        2,
+        f"vdp_jax: second {name}: exiting now without saving; the next run resumes from the last finished "
+        f"checkpoint\n".encode(),
+      )
+      os._exit(128 + signum)  # pylint: disable=protected-access
+    self.received = signum
+    self._event.set()
+    log.warning(
+      "received %s: saving a checkpoint after this step, then exiting (%s again exits at once, without saving)",
+      signal.Signals(signum).name,
+      "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name,
+    )
+
+  def _watch(self, reader: socket.socket) -> None:
+    while True:
+      try:
+        data = reader.recv(64)
+      except OSError:
+        return
+      if not data:  # the write end was closed by __exit__
+        return
+      for signum in data:
+        if signum in self.signals:
+          self._received(signum)
+
   def __enter__(self):
-    if threading.current_thread() is threading.main_thread():
-      for s in self.signals:
-        self._previous[s] = signal.signal(s, self._handle)
+    if threading.current_thread() is not threading.main_thread():
+      return self
+    reader, writer = socket.socketpair()
+    writer.setblocking(False)
+    self._pair = (reader, writer)
+    self._previous_fd = signal.set_wakeup_fd(writer.fileno(), warn_on_full_buffer=False)
+    self._thread = threading.Thread(target=self._watch, args=(reader,), name="PreemptionGuard", daemon=True)
+    self._thread.start()
+    for s in self.signals:
+      self._previous[s] = signal.signal(s, self._handle)
     return self
 
   def __exit__(self, *exc):
     for s, handler in self._previous.items():
       signal.signal(s, handler)
+    self._previous.clear()
+    if self._pair is not None:
+      signal.set_wakeup_fd(self._previous_fd if self._previous_fd is not None else -1)
+      reader, writer = self._pair
+      writer.close()
+      self._thread.join(timeout=5)
+      reader.close()
+      self._pair = None
     return False
+
+
+# ----------------------------------------------------------------------------- workdir lock
+class ResumeError(RuntimeError):
+  """A workdir this run cannot continue as asked (locked by another run, a checkpoint of a different
+  model, no restorable checkpoint); the message says what to do. The command line exits 2."""
+
+
+class WorkdirLock:
+  """One trainer per workdir: an exclusive `flock` on `<workdir>/.lock`, which names its holder.
+
+  The file holds the holder's pid, host, start time and command line, so a second trainer can say
+  who is using the workdir. The kernel releases the lock when its holder dies, however it dies, so a
+  `.lock` left by a killed run is taken over (with a warning naming the dead holder) rather than
+  blocking the workdir. On file systems without `flock` the holder's pid is checked instead, which
+  only works for a holder on this host.
+  """
+
+  def __init__(self, workdir: str | os.PathLike):
+    self.path = os.path.join(os.path.abspath(os.fspath(workdir)), ".lock")
+    self._fd: int | None = None
+
+  @staticmethod
+  def _describe(holder: Mapping[str, Any]) -> str:
+    return (
+      f"pid {holder.get('pid')} on host {holder.get('host')} (started {holder.get('started')}, "
+      f"command: {holder.get('command')})"
+    )
+
+  def _read(self, fd: int) -> dict:
+    os.lseek(fd, 0, os.SEEK_SET)
+    text = os.read(fd, 65536).decode("utf-8", "replace")
+    try:
+      holder = json.loads(text)
+    except ValueError:
+      return {}
+    return holder if isinstance(holder, dict) else {}
+
+  def _locked_error(self, holder: Mapping[str, Any]) -> ResumeError:
+    workdir = os.path.dirname(self.path)
+    who = self._describe(holder) if holder else "another process"
+    return ResumeError(
+      f"workdir {workdir} is in use by {who}: two trainers in one workdir would interleave metrics and "
+      f"delete each other's checkpoints. Wait for that run to finish, stop it (kill -TERM {holder.get('pid', 'PID')}; "
+      f"it saves and exits), or pass another --workdir. If that process no longer exists, delete {self.path}"
+    )
+
+  def acquire(self) -> "WorkdirLock":
+    import fcntl  # pylint: disable=import-outside-toplevel
+
+    while True:
+      fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+      try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+      except BlockingIOError:
+        holder = self._read(fd)
+        os.close(fd)
+        raise self._locked_error(holder) from None
+      except OSError as err:  # no flock on this file system: judge by the holder's pid
+        holder = self._read(fd)
+        if holder and holder.get("pid") != os.getpid() and _holder_alive(holder):
+          os.close(fd)
+          raise self._locked_error(holder) from None
+        log.warning("%s: file locks are not supported here (%s); only runs on this host are detected", self.path, err)
+      # The file may have been deleted (released) between open and flock: then the lock held is on
+      # a file no other trainer can see, so try again on the current one.
+      try:
+        same = os.path.samestat(os.fstat(fd), os.stat(self.path))
+      except FileNotFoundError:
+        same = False
+      if same:
+        break
+      os.close(fd)
+    previous = self._read(fd)
+    if previous and previous.get("pid") != os.getpid():
+      log.warning(
+        "took over the stale lock %s of %s: that run ended without releasing it (killed or crashed)",
+        self.path,
+        self._describe(previous),
+      )
+    mine = {
+      "pid": os.getpid(),
+      "host": socket.gethostname(),
+      "started": time.strftime("%Y-%m-%d %H:%M:%S %z"),
+      "command": " ".join(sys.argv),
+    }
+    os.ftruncate(fd, 0)
+    os.lseek(fd, 0, os.SEEK_SET)
+    os.write(fd, json.dumps(mine).encode())
+    os.fsync(fd)
+    self._fd = fd
+    return self
+
+  def release(self) -> None:
+    if self._fd is None:
+      return
+    try:
+      os.unlink(self.path)  # while still holding it, so no one locks the file being removed
+    except FileNotFoundError:
+      pass
+    os.close(self._fd)
+    self._fd = None
+
+  def __enter__(self):
+    return self.acquire()
+
+  def __exit__(self, *exc):
+    self.release()
+    return False
+
+
+def _holder_alive(holder: Mapping[str, Any]) -> bool:
+  if holder.get("host") != socket.gethostname():
+    return True  # cannot be checked from here
+  try:
+    os.kill(int(holder["pid"]), 0)
+  except ProcessLookupError:
+    return False
+  except (PermissionError, KeyError, TypeError, ValueError):
+    return True
+  return True

@@ -18,9 +18,11 @@ optimiser, sharded state, update step, checkpoint / resume, evaluator, loop. Out
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
+import signal
 import time
 from collections.abc import Iterator, Mapping
 from typing import Any
@@ -107,6 +109,34 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
   )
   if config.eval.every:
     need(bool(config.eval.task), "eval.task", "eval.every > 0 needs an MJX task name")
+  if config.checkpoint.keep_best:
+    valid = logged_metrics(config)
+    need(
+      config.checkpoint.best_metric in valid,
+      "checkpoint.best_metric",
+      f"{config.checkpoint.best_metric!r} is not a metric this run logs, so no best checkpoint would be kept; "
+      f"one of {', '.join(valid)} (or checkpoint.keep_best=0)",
+    )
+
+
+def logged_metrics(config: ml_collections.ConfigDict) -> list[str]:
+  """The scalars a run of `config` logs (metrics.jsonl keys), for checking checkpoint.best_metric.
+
+  The loss terms follow the method: its objective's loss (diffusion_loss or bc_loss) and, for a
+  method with an auxiliary loss, aux_loss and aux_mask_fraction (absent where the config switches
+  that loss off; the loop warns when best_metric never appears)."""
+  from vdp_jax.models.methods import METHODS, Method  # pylint: disable=import-outside-toplevel
+
+  names = [f"train/{k}" for k in trainer.STEP_METRICS]
+  method = METHODS.get(config.model.get("method", "volumedp"))
+  if method is not None:
+    names.append("train/bc_loss" if method.objective == "regression" else "train/diffusion_loss")
+    if method.aux_loss is not Method.aux_loss:
+      names += ["train/aux_loss", "train/aux_mask_fraction"]
+  names += ["perf/step_time_s", "perf/samples_per_s"]
+  if config.eval.every and config.eval.task:  # MJXEvaluator.run's scalars
+    names += [f"eval/{config.eval.task}/{k}" for k in ("success_rate", "mean_length", "seconds")]
+  return names
 
 
 def check_bounds_cover(config: ml_collections.ConfigDict, norm_stats: Mapping[str, Any]) -> list[str]:
@@ -160,20 +190,28 @@ def make_loader(config: ml_collections.ConfigDict, mesh, start_batch: int = 0) -
 
 # ----------------------------------------------------------------------------- logging
 class MetricWriter:
-  """Scalars to TensorBoard (tensorboardX, if installed) and to metrics.jsonl; process 0 only."""
+  """Scalars to TensorBoard (tensorboardX, if installed) and to metrics.jsonl; process 0 only.
 
-  def __init__(self, workdir: str, enabled: bool = True):
+  A resumed run (`resume_step`, 0 for a fresh start) first drops the rows of steps after it:
+  those were logged by a run that stopped (SIGKILL, a crash) before checkpointing them, and are
+  logged again as the steps are retrained, so every step appears once. TensorBoard is told the
+  same through `purge_step`.
+  """
+
+  def __init__(self, workdir: str, enabled: bool = True, resume_step: int = 0):
     self.enabled = enabled
     self.tb = None
     self.jsonl = None
     if not enabled:
       return
+    path = os.path.join(workdir, "metrics.jsonl")
+    _drop_rows_after(path, resume_step)
     # Open for the whole run (closed in close()), flushed after every write.
-    self.jsonl = open(os.path.join(workdir, "metrics.jsonl"), "a", encoding="utf-8")  # noqa: SIM115
+    self.jsonl = open(path, "a", encoding="utf-8")  # noqa: SIM115
     try:
       from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
 
-      self.tb = SummaryWriter(os.path.join(workdir, "tb"))
+      self.tb = SummaryWriter(os.path.join(workdir, "tb"), purge_step=resume_step + 1 if resume_step else None)
     except ImportError:
       log.warning(
         "tensorboardX is not installed (pip install 'tensorboardX>=2.6'): metrics go to metrics.jsonl only"
@@ -201,6 +239,29 @@ class MetricWriter:
       self.tb.close()
 
 
+def _drop_rows_after(path: str, step: int) -> None:
+  """Rewrites the metrics file `path` without its rows of steps > `step` (and without a last line cut
+  off by a kill); the new file replaces the old one in one rename."""
+  if not os.path.exists(path):
+    return
+  with open(path, encoding="utf-8") as f:
+    lines = f.readlines()
+  kept = []
+  for line in lines:
+    try:
+      row = json.loads(line)
+    except ValueError:
+      continue
+    if isinstance(row, dict) and int(row.get("step", 0)) <= step:
+      kept.append(line if line.endswith("\n") else line + "\n")
+  if kept == lines:
+    return
+  tmp = path + ".tmp"
+  with open(tmp, "w", encoding="utf-8") as f:
+    f.writelines(kept)
+  os.replace(tmp, path)
+
+
 def _progress(config, total: int, initial: int):
   from tqdm import tqdm  # pylint: disable=import-outside-toplevel
 
@@ -214,27 +275,106 @@ def _progress(config, total: int, initial: int):
   )
 
 
+# ----------------------------------------------------------------------------- resume
+def _short(err: BaseException) -> str:
+  text = " ".join(str(err).split())
+  return f"{type(err).__name__}: {text[:300]}{'...' if len(text) > 300 else ''}"
+
+
+def check_same_model(saved: ml_collections.ConfigDict, config: ml_collections.ConfigDict, where: str) -> None:
+  """Raises ResumeError naming the config.model fields that differ from the run's saved config.
+
+  Fields only one side has (a model option added to the code since the run started) are warned
+  about, not refused: the restore then tells whether the parameters still fit."""
+  changed, one_side = checkpoint_lib.config_changes(
+    saved.to_dict().get("model", {}), json.loads(config.model.to_json_best_effort()), "model"
+  )
+  if changed:
+    raise checkpoint_lib.ResumeError(
+      f"the run in {where} was trained with a different model; config fields (saved -> now): "
+      f"{'; '.join(changed)}. Resume with the run's own model config (saved in that checkpoint's config/) "
+      f"or start a new run in another --workdir"
+    )
+  for line in one_side:
+    log.warning("config field only in the saved run or only in this config (saved -> now): %s", line)
+
+
+def restore_latest_good(ckpt, abstract, steps: list[int], config, bad: dict[int, str]) -> Any:
+  """(state, step) of the newest of `steps` that restores. Newer steps that fail are moved aside
+  (Checkpointer.set_aside) with one warning each, once an older one restored: a failure of every
+  step is more likely a mismatch with this config than damage, so then nothing is moved and
+  ResumeError lists each step's error and the config fields that differ from the newest's."""
+  for step in steps:
+    if step in bad:
+      continue
+    try:
+      state, _, _ = ckpt.restore(abstract, step)
+    except Exception as err:  # pylint: disable=broad-except  # any damage: try the previous checkpoint
+      bad[step] = _short(err)
+      continue
+    for bad_step in sorted(b for b in bad if b > step):
+      target = ckpt.set_aside(bad_step)
+      log.warning(
+        "checkpoint step %d cannot be restored (%s): moved to %s; resuming from step %d instead",
+        bad_step,
+        bad[bad_step],
+        target,
+        step,
+      )
+    return state, step
+  errors = "; ".join(f"step {k}: {v}" for k, v in sorted(bad.items(), reverse=True))
+  hint = ""
+  try:
+    saved, _, _ = checkpoint_lib.read_config(ckpt.directory, max(steps))
+    changed, one_side = checkpoint_lib.config_changes(saved.to_dict(), json.loads(config.to_json_best_effort()))
+    if changed or one_side:
+      hint = f". Config fields that differ from the run's (saved -> now): {'; '.join((changed + one_side)[:12])}"
+  except Exception:  # pylint: disable=broad-except  # the hint is optional
+    pass
+  raise checkpoint_lib.ResumeError(
+    f"no checkpoint in {ckpt.directory} can be restored ({errors}){hint}. Resume with the run's own config, "
+    f"or move {ckpt.directory} away to start the run afresh"
+  )
+
+
 # ----------------------------------------------------------------------------- train
 def train(
   config: ml_collections.ConfigDict, workdir: str, stop_at_step: int | None = None, evaluator: Any = None
 ) -> dict[str, Any]:
-  """Trains (or resumes) a run; returns {"step", "metrics" (last logged), "stopped" reason}.
+  """Trains (or resumes) a run; returns {"step", "metrics" (of the last step), "stopped" reason}.
+
+  SIGTERM or SIGINT (Ctrl-C) stop it after the current step with a checkpoint of that step
+  (stopped: "signal N"); a second one exits the process at once (checkpoint.PreemptionGuard).
 
   Args:
     config: a train config (vdp_jax/presets.py `train_config` fields).
-    workdir: run directory; an existing checkpoint there is resumed.
+    workdir: run directory; an existing checkpoint there is resumed (the newest that restores).
     stop_at_step: stop early at this step (checkpointed); None: config.total_steps.
     evaluator: optional object with `run(step, params) -> dict of scalars` (default: an MJX
       evaluator when config.eval.every > 0).
 
   Raises:
     trainer.NonFiniteLossError: a step had a NaN / inf loss or gradient.
+    checkpoint.ResumeError: another run holds the workdir, its checkpoint is of a different model,
+      or none of its checkpoints restores.
   """
   validate_config(config)
   os.makedirs(workdir, exist_ok=True)
   is_main = jax.process_index() == 0
   total = int(config.total_steps)
   stop = min(total, int(stop_at_step)) if stop_at_step is not None else total
+
+  # From here on Ctrl-C or SIGTERM ask the loop to stop (before the loop too: then it saves nothing
+  # new), instead of raising through orbax's threads; the workdir lock comes before anything is
+  # written or cleaned up there.
+  with checkpoint_lib.PreemptionGuard() as guard, (
+    checkpoint_lib.WorkdirLock(workdir) if is_main else contextlib.nullcontext()
+  ):
+    return _train(config, workdir, stop, evaluator, guard)
+
+
+def _train(config, workdir: str, stop: int, evaluator, guard) -> dict[str, Any]:
+  is_main = jax.process_index() == 0
 
   # Mesh: every device of every host along one `data` axis.
   mesh = sharding_lib.make_mesh()
@@ -250,125 +390,167 @@ def train(
     best_mode=config.checkpoint.best_mode,
     async_save=config.checkpoint.async_save,
   )
-  resume_step = ckpt.latest_step()
+  writer = None
+  try:
+    steps = sorted(ckpt.all_steps(), reverse=True)
+    bad: dict[int, str] = {}  # step -> why it cannot be restored
+    saved = None
+    for s in steps:
+      try:
+        saved_config, norm_stats, _ = checkpoint_lib.read_config(ckpt.directory, s)
+      except Exception as err:  # pylint: disable=broad-except  # a damaged config/ item: try older
+        bad[s] = _short(err)
+        continue
+      saved = s
+      check_same_model(saved_config, config, os.path.join(ckpt.directory, str(s)))
+      break
+    if steps and saved is None:
+      restore_latest_good(ckpt, None, steps, config, bad)  # raises, listing the errors
 
-  # Input.
-  loader = make_loader(config, mesh)
-  if resume_step is None:
-    norm_stats = loader.norm_stats(config.data.norm_stats_cache or None)
-  else:
-    _, norm_stats, _ = checkpoint_lib.read_config(ckpt.directory, resume_step)
-  for warning in check_bounds_cover(config, norm_stats):
-    log.warning(warning)
+    # Input.
+    loader = make_loader(config, mesh)
+    if saved is None:
+      norm_stats = loader.norm_stats(config.data.norm_stats_cache or None)
+    for warning in check_bounds_cover(config, norm_stats):
+      log.warning(warning)
 
-  # Model and optimiser.
-  from vdp_jax.models import make_policy  # pylint: disable=import-outside-toplevel
+    # Model and optimiser.
+    from vdp_jax.models import make_policy  # pylint: disable=import-outside-toplevel
 
-  policy = make_policy(config.model, norm_stats=norm_stats)  # config.model.method
-  tx, schedule = trainer.make_optimizer(config)
+    policy = make_policy(config.model, norm_stats=norm_stats)  # config.model.method
+    tx, schedule = trainer.make_optimizer(config)
 
-  # State: born sharded, or restored onto the same shardings.
-  rng = jax.random.key(config.seed)
-  init_rng, train_rng = jax.random.split(rng)
-  if resume_step is None:
-    state, shardings = trainer.init_train_state(policy, tx, mesh, init_rng, config)
-  else:
-    abstract, shardings = trainer.abstract_train_state(policy, tx, mesh, config)
-    state, _, _ = ckpt.restore(abstract, resume_step)
-    log.info("resumed from %s at step %d", ckpt.directory, resume_step)
-  start = int(jax.device_get(state.step))
-  train_rng = jax.device_put(train_rng, sharding_lib.replicated(mesh))
-  step_fn = trainer.make_train_step(policy, tx, schedule, config, shardings, mesh)
+    # State: born sharded, or restored onto the same shardings.
+    rng = jax.random.key(config.seed)
+    init_rng, train_rng = jax.random.split(rng)
+    if saved is None:
+      state, shardings = trainer.init_train_state(policy, tx, mesh, init_rng, config)
+    else:
+      abstract, shardings = trainer.abstract_train_state(policy, tx, mesh, config)
+      state, resume_step = restore_latest_good(ckpt, abstract, [s for s in steps if s <= saved], config, bad)
+      log.info("resumed from %s at step %d", ckpt.directory, resume_step)
+    start = int(jax.device_get(state.step))
+    train_rng = jax.device_put(train_rng, sharding_lib.replicated(mesh))
+    step_fn = trainer.make_train_step(policy, tx, schedule, config, shardings, mesh)
 
-  if is_main:
-    with open(os.path.join(workdir, "config.json"), "w", encoding="utf-8") as f:
-      f.write(config.to_json_best_effort(indent=2))
-  writer = MetricWriter(workdir, enabled=is_main)
-  if evaluator is None and config.eval.every:
-    evaluator = MJXEvaluator(config, policy, workdir, writer)
+    if is_main:
+      with open(os.path.join(workdir, "config.json"), "w", encoding="utf-8") as f:
+        f.write(config.to_json_best_effort(indent=2))
+    writer = MetricWriter(workdir, enabled=is_main, resume_step=start)
+    if evaluator is None and config.eval.every:
+      evaluator = MJXEvaluator(config, policy, workdir, writer)
 
-  result = {"step": start, "metrics": {}, "stopped": "done"}
-  if start >= stop:
-    ckpt.close()
-    writer.close()
-    result["stopped"] = "already at stop step"
-    return result
+    result = {"step": start, "metrics": {}, "stopped": "done"}
+    if start >= stop:
+      result["stopped"] = "already at stop step"
+      return result
 
-  loader.start_batch = start  # one batch per step: batch number == step
-  batches: Iterator = iter(loader)
-  bar = _progress(config, stop, start)
-  window: list[dict[str, float]] = []
-  t_window = time.perf_counter()
-  last_logged: dict[str, float] = {}
+    loader.start_batch = start  # one batch per step: batch number == step
+    batches: Iterator = iter(loader)
+    bar = _progress(config, stop, start)
+    window: list[dict[str, float]] = []
+    t_window = time.perf_counter()
+    last_logged: dict[str, float] = {}
+    checked_best = False
 
-  def finish(prev) -> None:
-    """Host side of a dispatched step: fetch its metrics, stop on NaN, log every log_every."""
-    nonlocal t_window, last_logged
-    prev_step, prev_batch, prev_metrics = prev
-    host = {k: float(v) for k, v in jax.device_get(prev_metrics).items()}
-    dump = os.path.join(workdir, f"nonfinite_batch_step{prev_step}_p{jax.process_index()}.npz")
-    trainer.check_finite(host, prev_step, prev_batch, batch_number=prev_step, dump_path=dump)
-    done = prev_step + 1
-    window.append(host)
-    bar.set_postfix(loss=f"{host['loss']:.4f}", refresh=False)
-    if done % config.log_every == 0 or done == stop:
-      elapsed = time.perf_counter() - t_window
-      mean = {f"train/{k}": float(np.mean([w[k] for w in window])) for k in window[0] if k != "finite"}
-      mean["train/lr"] = window[-1]["lr"]
-      mean["perf/step_time_s"] = elapsed / len(window)
-      mean["perf/samples_per_s"] = config.batch_size * len(window) / elapsed
-      writer.scalars(done, mean)
-      last_logged = {**last_logged, **mean}
-      window.clear()
-      t_window = time.perf_counter()
-
-  pending = None  # (step, batch, metrics on device) of the last dispatched step
-  step = start
-  with checkpoint_lib.PreemptionGuard() as guard, jax.transfer_guard(config.transfer_guard):
-    try:
-      while step < stop:
-        batch = next(batches)
-        if step == start:
-          with jax.transfer_guard("allow"):
-            policy.check_obs({k: trainer.local_rows(batch[k]) for k in policy.obs_keys})
-        state, metrics = step_fn(state, batch, train_rng)
-        # The previous step's metrics are read while this one runs, so the device never waits.
-        with jax.transfer_guard("allow"):
-          if pending is not None:
-            finish(pending)
-          pending = (step, batch, metrics)
-          step += 1
-          bar.update(1)
-          eval_due = (
-            evaluator is not None and config.eval.every and (step % config.eval.every == 0 or step == stop)
+    def finish(prev, force: bool = False) -> None:
+      """Host side of a dispatched step: fetch its metrics, stop on NaN, log every log_every (and at
+      `force`, the step a signal stopped at, so the final metrics are of that step)."""
+      nonlocal t_window, last_logged, checked_best
+      if prev is not None:
+        prev_step, prev_batch, prev_metrics = prev
+        host = {k: float(v) for k, v in jax.device_get(prev_metrics).items()}
+        dump = os.path.join(workdir, f"nonfinite_batch_step{prev_step}_p{jax.process_index()}.npz")
+        trainer.check_finite(host, prev_step, prev_batch, batch_number=prev_step, dump_path=dump)
+        window.append(host)
+        bar.set_postfix(loss=f"{host['loss']:.4f}", refresh=False)
+        done = prev_step + 1
+      else:
+        done = step
+      if window and (done % config.log_every == 0 or done == stop or force):
+        elapsed = time.perf_counter() - t_window
+        mean = {f"train/{k}": float(np.mean([w[k] for w in window])) for k in window[0] if k != "finite"}
+        mean["train/lr"] = window[-1]["lr"]
+        mean["perf/step_time_s"] = elapsed / len(window)
+        mean["perf/samples_per_s"] = config.batch_size * len(window) / elapsed
+        writer.scalars(done, mean)
+        last_logged = {**last_logged, **mean}
+        window.clear()
+        t_window = time.perf_counter()
+        best = config.checkpoint.best_metric
+        if not checked_best and config.checkpoint.keep_best and not best.startswith("eval/") and best not in mean:
+          log.warning(
+            "checkpoint.best_metric %r is not among this run's metrics (%s): no best checkpoint is kept",
+            best,
+            ", ".join(sorted(mean)),
           )
-          save_due = step % config.checkpoint.every == 0 and step < stop
-          if step % config.log_every == 0 or eval_due or save_due:
-            finish(pending)  # logs, evals and saves see every step up to this one
-            pending = None
-          if eval_due:
-            eval_metrics = evaluator.run(step, state.ema_params)
-            writer.scalars(step, eval_metrics)
-            last_logged = {**last_logged, **eval_metrics}
-          if save_due:
-            ckpt.save(step, state, config, norm_stats, metrics=last_logged)
+        checked_best = True
+
+    pending = None  # (step, batch, metrics on device) of the last dispatched step
+    step = start
+    try:
+      with jax.transfer_guard(config.transfer_guard):
+        while step < stop and not guard.requested:
+          batch = next(batches)
+          if step == start:
+            with jax.transfer_guard("allow"):
+              policy.check_obs({k: trainer.local_rows(batch[k]) for k in policy.obs_keys})
+          state, metrics = step_fn(state, batch, train_rng)
+          # The previous step's metrics are read while this one runs, so the device never waits.
+          with jax.transfer_guard("allow"):
+            if pending is not None:
+              finish(pending)
+            pending = (step, batch, metrics)
+            step += 1
+            bar.update(1)
+            eval_due = (
+              evaluator is not None and config.eval.every and (step % config.eval.every == 0 or step == stop)
+            )
+            save_due = step % config.checkpoint.every == 0 and step < stop
+            if step % config.log_every == 0 or eval_due or save_due:
+              finish(pending)  # logs, evals and saves see every step up to this one
+              pending = None
+            if eval_due:
+              bar.set_description("eval", refresh=True)
+              log.info(
+                "%sevaluation at step %d (%d episodes of %s)...",
+                "final " if step == stop else "",
+                step,
+                config.eval.episodes,
+                config.eval.task or "the evaluator",
+              )
+              eval_metrics = evaluator.run(step, state.ema_params)
+              bar.set_description("train", refresh=False)
+              writer.scalars(step, eval_metrics)
+              last_logged = {**last_logged, **eval_metrics}
+            if save_due:
+              ckpt.save(step, state, config, norm_stats, metrics=last_logged)
         if guard.requested:
           result["stopped"] = f"signal {guard.received}"
-          break
-      if pending is not None:
         with jax.transfer_guard("allow"):
-          finish(pending)
+          finish(pending, force=True)  # the last step's metrics, logged even off the log period
     finally:
       bar.close()
       batches.close()
-  # Always leave a checkpoint at the last step (end of run, stop_at_step, or SIGTERM).
-  with jax.transfer_guard("allow"):
-    ckpt.save(step, state, config, norm_stats, metrics=last_logged)
-  ckpt.close()
-  writer.close()
-  result.update(step=step, metrics=last_logged)
-  log.info("stopped at step %d (%s)", step, result["stopped"])
-  return result
+    # Always leave a checkpoint at the last step (end of run, stop_at_step, or a signal).
+    if step > start:
+      with jax.transfer_guard("allow"):
+        ckpt.save(step, state, config, norm_stats, metrics=last_logged)
+    where = os.path.join(ckpt.directory, str(step))
+    log.info(
+      "stopped at step %d of %d (%s): %s%s",
+      step,
+      stop,
+      guard.name or result["stopped"],
+      f"checkpoint {where}" if step > start else "nothing new to save",
+      "; run the same command to continue" if step < stop else "",
+    )
+    result.update(step=step, metrics=last_logged)
+    return result
+  finally:
+    ckpt.close()  # waits for the save in flight, also when the loop raised
+    if writer is not None:
+      writer.close()
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -440,9 +622,15 @@ def main(argv) -> None:
 
     with cli.quiet_missing_warp():
       from vdp_jax import envs  # noqa: F401  # pylint: disable=import-outside-toplevel,unused-import
-  result = train(config, flags_.workdir, stop_at_step=flags_.stop_at_step)
+  try:
+    result = train(config, flags_.workdir, stop_at_step=flags_.stop_at_step)
+  except checkpoint_lib.ResumeError as err:
+    print(f"vdp_jax.train: {err}", file=sys.stderr)
+    sys.exit(2)
   if jax.process_index() == 0:
     print(json.dumps({"step": result["step"], "stopped": result["stopped"], **result["metrics"]}))
+  if result["stopped"] == f"signal {int(signal.SIGINT)}":
+    sys.exit(130)  # interrupted (after saving), as shells expect: `train && evaluate` stops there
 
 
 if __name__ == "__main__":

@@ -131,6 +131,10 @@ def loss_and_grads(policy, params, batch: Mapping[str, jax.Array], rng: jax.Arra
   return jax.value_and_grad(policy.compute_loss, has_aux=True)(params, batch, rng)
 
 
+# What every update step reports besides its loss terms (the policy's compute_loss metrics).
+STEP_METRICS = ("loss", "grad_norm", "param_norm", "lr", "ema_decay")
+
+
 def make_train_step(
   policy,
   tx: optax.GradientTransformation,

@@ -1,4 +1,5 @@
-"""vdp_jax.checkpoint: retention, SIGKILL during a save, SIGTERM. (load_policy: test_train.)"""
+"""vdp_jax.checkpoint and the trainer's faults: retention, SIGKILL during a save, SIGTERM, Ctrl-C, a
+damaged latest checkpoint, a changed model, a held workdir. (Guard and lock units: test_workdir.)"""
 
 from __future__ import annotations
 
@@ -61,12 +62,12 @@ def micro(tmp_path_factory):
   return {"data": data, "config": tu.write_config(str(base), data), "cache": str(base / "jax_cache")}
 
 
-def _start(micro, workdir, marker, **hooks):
+def _start(micro, workdir, marker, *overrides, **hooks):
   env = tu.child_env(micro["cache"])
   env["VDP_TEST_MARKER"] = str(marker)
   env.update({k: str(v) for k, v in hooks.items()})
   return subprocess.Popen(
-    [sys.executable, "-c", WRAPPER, f"--config={micro['config']}", f"--workdir={workdir}"],
+    [sys.executable, "-c", WRAPPER, f"--config={micro['config']}", f"--workdir={workdir}", *overrides],
     cwd=tu.ROOT,
     env=env,
     stdout=subprocess.PIPE,
@@ -93,6 +94,22 @@ def _state(workdir, step):
   return ocp.StandardCheckpointer().restore(os.path.join(workdir, "checkpoints", str(step), "state"))
 
 
+def _rows(workdir):
+  return [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"), encoding="utf-8")]
+
+
+def _train(micro, workdir, *overrides):
+  return subprocess.run(
+    tu.train_command(micro["config"], str(workdir), *overrides),
+    cwd=tu.ROOT,
+    env=tu.child_env(micro["cache"]),
+    capture_output=True,
+    check=False,
+    text=True,
+    timeout=300,
+  )
+
+
 def test_sigkill_during_a_save_then_sigterm_then_resume(micro, tmp_path):
   """A preempted life: killed mid-save at step 4, resumed and stopped by SIGTERM, resumed again."""
   run = tmp_path / "run"
@@ -104,6 +121,7 @@ def test_sigkill_during_a_save_then_sigterm_then_resume(micro, tmp_path):
   entries = os.listdir(run / "checkpoints")
   assert "2" in entries and "4" not in entries  # step 4 was written but never committed
   assert any(".orbax-checkpoint-tmp" in e for e in entries), entries
+  assert [r["step"] for r in _rows(run)] == [1, 2, 3, 4]  # 3 and 4 were logged, never checkpointed
 
   # Resume: from step 2, not from the half-saved 4; SIGTERM during step 3 saves 3 and exits 0.
   marker = tmp_path / "running"
@@ -113,27 +131,114 @@ def test_sigkill_during_a_save_then_sigterm_then_resume(micro, tmp_path):
   out, err = proc.communicate(timeout=240)
   assert proc.returncode == 0, err[-4000:]
   assert "resumed from" in err and "at step 2" in err
+  assert "stopped at step 3 of 4 (SIGTERM): checkpoint" in err and "Traceback" not in err
   final = json.loads(out.strip().splitlines()[-1])
   assert final["stopped"] == f"signal {int(signal.SIGTERM)}" and final["step"] == 3, final
   entries = sorted(os.listdir(run / "checkpoints"))
   assert entries == ["2", "3"], entries  # the stale temporary directory was removed
   assert int(_state(run, 3)["step"]) == 3
+  rows = _rows(run)
+  assert [r["step"] for r in rows] == [1, 2, 3]  # the SIGKILLed run's rows of 3 and 4 were dropped
+  assert final["train/loss"] == rows[-1]["train/loss"]
 
-  resumed = subprocess.run(
-    tu.train_command(micro["config"], str(run)),
-    cwd=tu.ROOT,
-    env=tu.child_env(micro["cache"]),
-    capture_output=True,
-    check=False,
-    text=True,
-    timeout=300,
-  )
+  resumed = _train(micro, run)
   assert resumed.returncode == 0, resumed.stderr[-4000:]
   assert "at step 3" in resumed.stderr
   assert json.loads(resumed.stdout.strip().splitlines()[-1])["step"] == 4
+  assert [r["step"] for r in _rows(run)] == [1, 2, 3, 4]
   state = _state(run, 4)
   assert int(state["step"]) == 4
   assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(state["params"]))
+
+
+def test_ctrl_c_saves_the_stop_step_and_a_second_ctrl_c_exits_at_once(micro, tmp_path):
+  """Ctrl-C stops after the step with its checkpoint (status 130, no traceback); pressed twice it
+  exits at once; resuming ends where an uninterrupted run ends, with each step logged once."""
+  run = tmp_path / "run"
+  # Ctrl-C while step 0's metrics are read: step 1 is running and completes, so the run stops at 2.
+  # Logging every 4 steps, step 2 is logged all the same and the final line carries its metrics.
+  proc = _start(micro, run, tmp_path / "first", "--config.log_every=4", VDP_TEST_SLOW_STEPS=1.5)
+  _wait_for(tmp_path / "first", proc)
+  proc.send_signal(signal.SIGINT)
+  out, err = proc.communicate(timeout=240)
+  assert proc.returncode == 130, err[-4000:]
+  assert "Traceback" not in err and "Event loop is closed" not in err
+  final = json.loads(out.strip().splitlines()[-1])
+  assert final["stopped"] == f"signal {int(signal.SIGINT)}" and final["step"] == 2, final
+  assert f"stopped at step 2 of 4 (SIGINT): checkpoint {run / 'checkpoints' / '2'}" in err
+  assert sorted(os.listdir(run / "checkpoints")) == ["2"] and int(_state(run, 2)["step"]) == 2
+  rows = _rows(run)
+  assert [r["step"] for r in rows] == [2] and final["train/loss"] == rows[0]["train/loss"]
+
+  proc = _start(micro, run, tmp_path / "second", VDP_TEST_SLOW_STEPS=5)
+  _wait_for(tmp_path / "second", proc)
+  proc.send_signal(signal.SIGINT)
+  time.sleep(0.5)
+  t0 = time.time()
+  proc.send_signal(signal.SIGINT)
+  out, err = proc.communicate(timeout=60)
+  assert time.time() - t0 < 4, "a second Ctrl-C waits for the step"  # the step sleeps 5 s
+  assert proc.returncode == 130 and "second SIGINT: exiting now without saving" in err, err[-4000:]
+  assert "Traceback" not in err
+  assert sorted(os.listdir(run / "checkpoints")) == ["2"]
+
+  resumed = _train(micro, run)
+  assert resumed.returncode == 0 and "at step 2" in resumed.stderr, resumed.stderr[-4000:]
+  whole = _train(micro, tmp_path / "whole")
+  assert whole.returncode == 0, whole.stderr[-4000:]
+  assert [r["step"] for r in _rows(run)] == [2, 3, 4]
+  assert [r["train/loss"] for r in _rows(run)[1:]] == [r["train/loss"] for r in _rows(tmp_path / "whole")[2:]]
+  for a, b in zip(jax.tree.leaves(_state(run, 4)), jax.tree.leaves(_state(tmp_path / "whole", 4))):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_damaged_latest_checkpoint_falls_back_and_a_changed_model_or_a_held_workdir_exit_2(micro, tmp_path):
+  """A truncated latest checkpoint is set aside and the previous one resumed (retraining to the same
+  state); a changed config.model exits 2 naming the fields; so does a workdir another run holds."""
+  run = str(tmp_path / "run")
+  proc = tu.run_python(
+    f"""
+    import importlib.util, logging, os
+    import jax, numpy as np
+    import orbax.checkpoint as ocp
+    from vdp_jax import train
+
+    logging.basicConfig(level=logging.INFO)
+    spec = importlib.util.spec_from_file_location("micro", {micro["config"]!r})
+    module = importlib.util.module_from_spec(spec); spec.loader.exec_module(module)
+    config = module.get_config()
+    run = {run!r}
+    assert train.train(config, run)["step"] == 4
+    state_dir = os.path.join(run, "checkpoints", "4", "state")
+    before = ocp.StandardCheckpointer().restore(state_dir)
+    for root, _, files in os.walk(state_dir):  # a half-copied checkpoint
+      for name in files:
+        path = os.path.join(root, name)
+        os.truncate(path, os.path.getsize(path) // 2)
+    assert train.train(config, run)["step"] == 4
+    after = ocp.StandardCheckpointer().restore(state_dir)
+    for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(after)):
+      np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    print(sorted(os.listdir(os.path.join(run, "corrupt_checkpoints"))))
+    """,
+    tu.child_env(micro["cache"]),
+  )
+  assert proc.stdout.strip().splitlines()[-1] == "['4']"
+  lines = [line for line in proc.stderr.splitlines() if "cannot be restored" in line]
+  assert len(lines) == 1 and "checkpoint step 4 cannot be restored (" in lines[0], proc.stderr[-4000:]
+  assert f"moved to {os.path.join(run, 'corrupt_checkpoints', '4')}; resuming from step 2 instead" in lines[0]
+  assert [r["step"] for r in _rows(run)] == [1, 2, 3, 4]
+
+  changed = _train(micro, run, "--config.model.decoder.width=64", "--config.model.tokens.num_tokens=2")
+  assert changed.returncode == 2, changed.stderr[-4000:]
+  assert "was trained with a different model" in changed.stderr
+  assert "model.decoder.width: 32 -> 64; model.tokens.num_tokens: 4 -> 2" in changed.stderr
+  assert "partial_restore" not in changed.stderr and "Traceback" not in changed.stderr
+
+  with checkpoint.WorkdirLock(run):
+    held = _train(micro, run)
+  assert held.returncode == 2 and f"is in use by pid {os.getpid()}" in held.stderr, held.stderr[-4000:]
+  assert "Traceback" not in held.stderr
 
 
 def _tiny_config():

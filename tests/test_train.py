@@ -170,3 +170,39 @@ def test_adamw_skips_weight_decay_on_vectors_and_clips():
   clip = optax.clip_by_global_norm(1.0)
   clipped, _ = clip.update(big, clip.init(big))
   np.testing.assert_allclose(float(optax.tree.norm(clipped)), 1.0, rtol=1e-6)
+
+
+def test_best_metric_must_be_one_the_run_logs(micro):
+  import importlib.util
+
+  from vdp_jax import train
+
+  spec = importlib.util.spec_from_file_location("micro", micro["config"])
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  config = module.get_config()
+  train.validate_config(config)  # train/loss
+  config.unlock()
+  config.checkpoint.best_metric = "train/los"
+  with pytest.raises(ValueError) as err:
+    train.validate_config(config)
+  message = str(err.value)
+  assert message.startswith("config.checkpoint.best_metric: 'train/los' is not a metric this run logs")
+  for name in ("train/loss", "train/diffusion_loss", "train/aux_loss", "perf/samples_per_s"):
+    assert name in message
+  assert "bc_loss" not in message  # a diffusion method
+  assert "or eval/<eval.task>/success_rate etc. with eval.every > 0" in message
+  config.eval.task = "poke_cube"  # evaluation configured but switched off (eval.every = 0): a warning
+  config.checkpoint.best_metric = "eval/poke_cube/success_rate"
+  train.validate_config(config)
+  config.checkpoint.keep_best = 0  # no best checkpoint kept: the name is not used
+  train.validate_config(config)
+  config.checkpoint.keep_best = 1
+  config.model.method = "bc"
+  config.eval.every = 10
+  train.validate_config(config)
+  config.checkpoint.best_metric = "eval/poke_cube/succes_rate"
+  with pytest.raises(ValueError, match="one of .*eval/poke_cube/success_rate"):
+    train.validate_config(config)
+  names = train.logged_metrics(config)
+  assert "train/bc_loss" in names and "train/diffusion_loss" not in names

@@ -23,7 +23,7 @@ GUARDED_SLEEP = r"""
 import signal, sys, time
 from vdp_jax import checkpoint
 
-with checkpoint.PreemptionGuard() as guard:
+with checkpoint.PreemptionGuard():
   signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
   print("ready", flush=True)
   time.sleep(120)

@@ -207,7 +207,9 @@ def _flatten(tree: Any, prefix: str) -> dict[str, Any]:
   return {prefix: tree}
 
 
-def config_changes(saved: Mapping[str, Any], new: Mapping[str, Any], prefix: str = "") -> tuple[list[str], list[str]]:
+def config_changes(
+  saved: Mapping[str, Any], new: Mapping[str, Any], prefix: str = ""
+) -> tuple[list[str], list[str]]:
   """(fields whose value differs, fields only one side has) between two config dicts, each as
   ``"model.decoder.width: 32 -> 64"``; tuples and lists compare equal (JSON keeps lists only)."""
   a = _flatten(json.loads(json.dumps(saved, default=str)), prefix)
@@ -339,7 +341,8 @@ class PreemptionGuard:
     self.received = signum
     self._event.set()
     log.warning(
-      "received %s: saving a checkpoint after this step, then exiting (%s again exits at once, without saving)",
+      "received %s: saving a checkpoint after this step, then exiting (%s again exits at once, "
+      "without saving)",
       signal.Signals(signum).name,
       "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name,
     )
@@ -424,8 +427,9 @@ class WorkdirLock:
     who = self._describe(holder) if holder else "another process"
     return ResumeError(
       f"workdir {workdir} is in use by {who}: two trainers in one workdir would interleave metrics and "
-      f"delete each other's checkpoints. Wait for that run to finish, stop it (kill -TERM {holder.get('pid', 'PID')}; "
-      f"it saves and exits), or pass another --workdir. If that process no longer exists, delete {self.path}"
+      f"delete each other's checkpoints. Wait for that run to finish, stop it (kill -TERM "
+      f"{holder.get('pid', 'PID')}; it saves and exits), or pass another --workdir. If that process no "
+      f"longer exists, delete {self.path}"
     )
 
   def acquire(self) -> "WorkdirLock":
@@ -444,7 +448,9 @@ class WorkdirLock:
         if holder and holder.get("pid") != os.getpid() and _holder_alive(holder):
           os.close(fd)
           raise self._locked_error(holder) from None
-        log.warning("%s: file locks are not supported here (%s); only runs on this host are detected", self.path, err)
+        log.warning(
+          "%s: file locks are not supported here (%s); only runs on this host are detected", self.path, err
+        )
       # The file may have been deleted (released) between open and flock: then the lock held is on
       # a file no other trainer can see, so try again on the current one.
       try:

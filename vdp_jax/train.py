@@ -109,14 +109,20 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
   )
   if config.eval.every:
     need(bool(config.eval.task), "eval.task", "eval.every > 0 needs an MJX task name")
-  if config.checkpoint.keep_best:
-    valid = logged_metrics(config)
-    need(
-      config.checkpoint.best_metric in valid,
-      "checkpoint.best_metric",
-      f"{config.checkpoint.best_metric!r} is not a metric this run logs, so no best checkpoint would be kept; "
-      f"one of {', '.join(valid)} (or checkpoint.keep_best=0)",
-    )
+  best = config.checkpoint.best_metric
+  if config.checkpoint.keep_best and best not in logged_metrics(config):
+    if not config.eval.every and config.eval.task and best in _eval_metrics(config.eval.task):
+      # Evaluation switched off for this run (a comparison evaluates afterwards): not a typo.
+      log.warning("checkpoint.best_metric %r: eval.every is 0, so no best checkpoint is kept", best)
+    else:
+      need(
+        False,
+        "checkpoint.best_metric",
+        f"{best!r} is not a metric this run logs, so no best checkpoint would be kept; one of "
+        f"{', '.join(logged_metrics(config))}"
+        f"{'' if config.eval.every else ', or eval/<eval.task>/success_rate etc. with eval.every > 0'} "
+        f"(or checkpoint.keep_best=0)",
+      )
 
 
 def logged_metrics(config: ml_collections.ConfigDict) -> list[str]:
@@ -134,9 +140,13 @@ def logged_metrics(config: ml_collections.ConfigDict) -> list[str]:
     if method.aux_loss is not Method.aux_loss:
       names += ["train/aux_loss", "train/aux_mask_fraction"]
   names += ["perf/step_time_s", "perf/samples_per_s"]
-  if config.eval.every and config.eval.task:  # MJXEvaluator.run's scalars
-    names += [f"eval/{config.eval.task}/{k}" for k in ("success_rate", "mean_length", "seconds")]
+  if config.eval.every and config.eval.task:
+    names += _eval_metrics(config.eval.task)
   return names
+
+
+def _eval_metrics(task: str) -> list[str]:
+  return [f"eval/{task}/{k}" for k in ("success_rate", "mean_length", "seconds")]  # MJXEvaluator.run's
 
 
 def check_bounds_cover(config: ml_collections.ConfigDict, norm_stats: Mapping[str, Any]) -> list[str]:
@@ -211,7 +221,8 @@ class MetricWriter:
     try:
       from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
 
-      self.tb = SummaryWriter(os.path.join(workdir, "tb"), purge_step=resume_step + 1 if resume_step else None)
+      purge = resume_step + 1 if resume_step else None
+      self.tb = SummaryWriter(os.path.join(workdir, "tb"), purge_step=purge)
     except ImportError:
       log.warning(
         "tensorboardX is not installed (pip install 'tensorboardX>=2.6'): metrics go to metrics.jsonl only"
@@ -326,9 +337,11 @@ def restore_latest_good(ckpt, abstract, steps: list[int], config, bad: dict[int,
   hint = ""
   try:
     saved, _, _ = checkpoint_lib.read_config(ckpt.directory, max(steps))
-    changed, one_side = checkpoint_lib.config_changes(saved.to_dict(), json.loads(config.to_json_best_effort()))
+    now = json.loads(config.to_json_best_effort())
+    changed, one_side = checkpoint_lib.config_changes(saved.to_dict(), now)
     if changed or one_side:
-      hint = f". Config fields that differ from the run's (saved -> now): {'; '.join((changed + one_side)[:12])}"
+      fields = "; ".join((changed + one_side)[:12])
+      hint = f". Config fields that differ from the run's (saved -> now): {fields}"
   except Exception:  # pylint: disable=broad-except  # the hint is optional
     pass
   raise checkpoint_lib.ResumeError(
@@ -478,7 +491,8 @@ def _train(config, workdir: str, stop: int, evaluator, guard) -> dict[str, Any]:
         window.clear()
         t_window = time.perf_counter()
         best = config.checkpoint.best_metric
-        if not checked_best and config.checkpoint.keep_best and not best.startswith("eval/") and best not in mean:
+        unranked = config.checkpoint.keep_best and not best.startswith("eval/") and best not in mean
+        if unranked and not checked_best:
           log.warning(
             "checkpoint.best_metric %r is not among this run's metrics (%s): no best checkpoint is kept",
             best,

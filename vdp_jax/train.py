@@ -35,7 +35,7 @@ from vdp_jax import checkpoint as checkpoint_lib
 from vdp_jax import geometry, trainer
 from vdp_jax import sharding as sharding_lib
 from vdp_jax.data import loader as loader_lib
-from vdp_jax.data import rlds, transforms
+from vdp_jax.data import rlds, schema, transforms
 from vdp_jax.eval.training_eval import MJXEvaluator
 
 log = logging.getLogger("vdp_jax.train")
@@ -67,7 +67,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
   if config.data.get("check_bounds", True):
     try:
       rlds.check_dataset_bounds(paths, m.volume.bounds)
-    except FileNotFoundError as err:
+    except (FileNotFoundError, rlds.DatasetError, schema.SchemaError) as err:  # not a readable dataset
       need(False, "data.paths", str(err))
     except ValueError as err:
       need(False, "model.volume.bounds", f"{err}; --config.data.check_bounds=False trains with them anyway")

@@ -250,8 +250,11 @@ def test_evaluate_serves_a_checkpoint_beside_the_random_baseline(tmp_path, capsy
   assert 1 <= focus["effective_voxels"] <= focus["num_voxels"]
   for point in focus["points"].values():
     assert 0 <= point["mass"] <= 1 and 0 < point["uniform"] < 1 and len(point["per_step"]["mass"]) == 4
-  with pytest.raises(FileNotFoundError, match="no such directory"):
+  with pytest.raises(SystemExit) as exit_info:  # one line naming the directory, no traceback
     evaluate.main(["--checkpoint", str(tmp_path / "missing")])
+  err = capsys.readouterr().err
+  assert exit_info.value.code == 2 and "Traceback" not in err
+  assert err.strip().splitlines()[-1].startswith(f"vdp_jax.evaluate: --checkpoint '{tmp_path / 'missing'}': no such")
 
 
 def test_evaluate_token_focus_needs_a_checkpoint(capsys):

@@ -15,12 +15,20 @@ in ``define_flags(flag_values)``, so importing it defines nothing, and runs on t
 ``--flag`` / ``--noflag``, ``--help`` prints the module's docstring and its flags and exits 0, and
 a bad command line (unknown flag, bad value, missing required flag, unexpected argument) prints
 one line naming it and exits 2 before any work starts.
+
+Errors the user can act on arrive the same way, as one line naming the file and what to do, with no
+traceback: a config file that is missing or fails to load (``parse_or_exit``'s ``config_flags``),
+exit 2; a full disk while the command runs (``exit_on_disk_full``, around every ``run_app``
+command), exit 1. ``VDP_DEBUG=1`` in the environment turns those lines back into the exceptions
+with their tracebacks (``fail``'s ``error``).
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
+import os
 import sys
 import types
 from typing import Any, Callable, Iterator, NoReturn, Sequence
@@ -41,17 +49,136 @@ MISSING_WARP_LINES = frozenset(
 )
 
 
+DEBUG_ENV = "VDP_DEBUG"
+
+# errno values of a disk with no room left for the command's output.
+DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+# The same faults as the text of errors that carry no errno (tensorstore's, orbax's wrappers).
+DISK_FULL_TEXTS = ("No space left on device", "Disk quota exceeded", "OS error 28")
+
+
 def usage_error(prog: str, message: str) -> NoReturn:
   """Prints ``<prog>: bad command line: <message>`` to stderr and exits with status 2."""
   print(f"{prog}: bad command line: {message}", file=sys.stderr)
   sys.exit(2)
 
 
+def debugging() -> bool:
+  """Whether ``VDP_DEBUG`` is set (to anything but empty or 0): errors ``fail`` would report in
+  one line are raised instead, with their tracebacks."""
+  return os.environ.get(DEBUG_ENV, "").strip() not in ("", "0")
+
+
+def fail(prog: str, message: str, status: int = 2, error: BaseException | None = None) -> NoReturn:
+  """Prints ``<prog>: <message>`` to stderr as one line and exits with ``status``: 2 when the input
+  (a file, a flag) is wrong, 1 for a fault while running. Under ``VDP_DEBUG`` the exception being
+  reported, ``error``, is raised instead, so its traceback shows."""
+  if error is not None and debugging():
+    raise error
+  print(f"{prog}: {_flatten(message)}", file=sys.stderr)
+  sys.exit(status)
+
+
+def disk_full(err: BaseException) -> BaseException | None:
+  """The exception in ``err``'s chain (causes, contexts, exception groups) reporting a full disk
+  (errno ENOSPC / EDQUOT, or that text where a library wrapped it); None if there is none."""
+  seen: set[int] = set()
+  todo: list[BaseException | None] = [err]
+  while todo:
+    e = todo.pop()
+    if e is None or id(e) in seen:
+      continue
+    seen.add(id(e))
+    if isinstance(e, OSError) and e.errno in DISK_FULL_ERRNOS:
+      return e
+    if any(text in str(e) for text in DISK_FULL_TEXTS):
+      return e
+    todo += [e.__cause__, e.__context__, *getattr(e, "exceptions", ())]
+  return None
+
+
+@contextlib.contextmanager
+def exit_on_disk_full(prog: str, where: str | None = None, advice: str = "") -> Iterator[None]:
+  """Turns a full disk inside the block into one line and exit status 1: the file being written
+  (where the error names one), the directory ``where`` the command writes, and ``advice`` on what
+  to do besides freeing space. Any other exception passes through unchanged."""
+  try:
+    yield
+  except Exception as err:  # pylint: disable=broad-except
+    full = disk_full(err)
+    if full is None:
+      raise
+    reason = getattr(full, "strerror", None) or "No space left on device"
+    filename = getattr(full, "filename", None)
+    if filename:
+      what = f"{reason} writing {filename}"
+    else:
+      text = _flatten(str(full))
+      what = text if len(text) <= 300 else text[:300] + "..."
+    place = f"the disk holding {where} is full" if where else "the disk is full"
+    advice = f"; {advice}" if advice else ""
+    fail(
+      prog,
+      f"{place} ({what}): free space there or write elsewhere{advice} ({DEBUG_ENV}=1 shows the traceback)",
+      1,
+      error=err,
+    )
+
+
+def _flatten(message: str) -> str:
+  return " ".join(message.replace("\\n", " ").replace("\\'", "'").split())
+
+
 def _one_line(err: Exception) -> str:
   message = str(err)
   if isinstance(err, (AttributeError, KeyError)) and len(message) > 1 and message[0] == message[-1] == "'":
     message = "unknown config field " + message[1:-1]  # ConfigDict's repr-quoted "did you mean" text
-  return message.replace("\\n", " ").replace("\n", " ").replace("\\'", "'")
+  return _flatten(message)
+
+
+# What ml_collections puts before the traceback of a TypeError / ValueError raised in a config file.
+_CONFIG_TRACE = "Error whilst parsing config file:"
+_USAGE_ERRORS = (AttributeError, KeyError, TypeError, ValueError, flags.Error)
+
+
+def _argv_value(argv: Sequence[str], name: str) -> str | None:
+  """The last value ``argv`` gives flag ``name`` (``--name=V`` or ``--name V``, one dash or two)."""
+  value = None
+  for i, arg in enumerate(argv):
+    if arg == "--":
+      break
+    for dash in ("--", "-"):
+      if arg.startswith(f"{dash}{name}="):
+        value = arg[len(dash) + len(name) + 1 :]
+      elif arg == f"{dash}{name}" and i + 1 < len(argv):
+        value = argv[i + 1]
+  return value
+
+
+def _config_file_error(name: str, spec: str, err: BaseException) -> str | None:
+  """The one line for flag ``name``'s config file ``spec`` (``FILE.py[:ARG]``) that failed to load
+  with ``err``; None when ``err`` is not about loading the file (an override's typo, say)."""
+  path = spec.split(":", 1)[0]
+  where = f"--{name} {path}"
+  if not os.path.isfile(path):
+    relative = "" if os.path.isabs(path) else f" (a relative path is looked up from {os.getcwd()})"
+    return (
+      f"{where}: no such config file{relative}; pass a config file's path, e.g. configs/mjx.py:poke_cube "
+      "from the checkout or that file's absolute path from anywhere"
+    )
+  debug = f"{DEBUG_ENV}=1 shows the traceback"
+  if _CONFIG_TRACE in str(err):
+    last = [line for line in str(err).splitlines() if line.strip()][-1].strip()  # "ValueError: ..."
+    return f"{where}: get_config({spec.split(':', 1)[1] if ':' in spec else ''}) failed: {last} ({debug})"
+  if isinstance(err, ImportError):
+    return (
+      f"{where}: the config file imports a module Python cannot find ({err}); import the package's "
+      "settings from vdp_jax (e.g. vdp_jax.presets), or put the module's directory on PYTHONPATH "
+      f"({debug})"
+    )
+  if isinstance(err, _USAGE_ERRORS):
+    return None
+  return f"{where}: the config file failed to load: {type(err).__name__}: {err} ({debug})"
 
 
 def _print_help(doc: str | None, define: Callable[[flags.FlagValues], Any] | None, flag_values) -> None:
@@ -71,13 +198,16 @@ def parse_or_exit(
   prog: str,
   doc: str | None = None,
   define: Callable[[flags.FlagValues], Any] | None = None,
+  config_flags: Sequence[str] = (),
 ) -> list[str]:
   """Parses ``argv`` (``argv[0]`` the program) into ``flag_values``; returns the positional
   arguments after ``argv[0]``.
 
   ``--help`` (or ``-h``, ``--helpfull``) prints ``doc`` and the flags ``define`` adds to a fresh
   flag set (default: all of ``flag_values``) and exits 0. A bad command line (a ConfigDict
-  override's unknown field or wrong type included) exits 2 through ``usage_error``.
+  override's unknown field or wrong type included) exits 2 through ``usage_error``. So does a
+  config file named by one of ``config_flags`` (ml_collections ``DEFINE_config_file`` flags) that
+  is missing, does not import or whose ``get_config`` raises: one line naming the file.
   """
   argv = list(argv)
   options = argv[1 : argv.index("--")] if "--" in argv else argv[1:]
@@ -85,9 +215,25 @@ def parse_or_exit(
     _print_help(doc, define, flag_values)
     sys.exit(0)
   try:
-    return flag_values(argv)[1:]
-  except (AttributeError, KeyError, TypeError, ValueError, flags.Error) as err:
-    usage_error(prog, _one_line(err))
+    rest = flag_values(argv)[1:]
+  except Exception as err:  # pylint: disable=broad-except
+    for name in config_flags:
+      spec = _argv_value(options, name)
+      message = spec and _config_file_error(name, spec, err)
+      if message:
+        fail(prog, message, 2, error=err)
+    if isinstance(err, _USAGE_ERRORS):
+      usage_error(prog, _one_line(err))
+    raise
+  for name in config_flags:
+    try:
+      # ml_collections defers an OSError while loading the file (a missing one) until the config
+      # is first read, which would be deep inside the command.
+      getattr(flag_values[name].value, "lock", None)
+    except OSError as err:
+      spec = flag_values[name].config_filename
+      fail(prog, _config_file_error(name, spec, err.__cause__ or err) or f"--{name} {spec}: {err}", 2, error=err)
+  return rest
 
 
 def parse(
@@ -141,7 +287,8 @@ def run_app(
       # Warnings and errors only, as without absl's log handler: INFO from libraries (orbax, MJX's
       # device notice) would bury the command's own output; --verbosity=0 brings it back.
       absl_logging.set_verbosity(absl_logging.WARNING)
-    status = run(args)
+    with exit_on_disk_full(prog):
+      status = run(args)
     return status if isinstance(status, int) else 0
 
   app.run(main, flags_parser=lambda argv: argv)  # already parsed above

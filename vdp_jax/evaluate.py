@@ -22,9 +22,10 @@ lengths, the fraction of episodes that reached each of the task's intermediate s
 ``subgoal_rates``; per episode, ``success`` and ``subgoals_reached``; the ``perturbation``'s
 changed fields, {} when nominal, and its ``perturbation_draws``, per episode the sizes of what
 each reset drew, e.g. ``camera_rot_deg``), ``<task>_<policy>.gif`` (a few rollouts) and ``summary.png``
-(all policies). Exit status 2 if any episode had non-finite
-physics (reported as an error, not counted as a failure); 1 if ``--require_better_than=<baseline>``
-and the policy's success rate is not above it.
+(all policies). Exit status 2 if any episode had non-finite physics (reported as an error, not
+counted as a failure), or with one line naming it if ``--checkpoint`` holds no finished checkpoint;
+1 if ``--require_better_than=<baseline>`` and the policy's success rate is not above it, or if the
+disk fills while writing ``--out`` (one line naming the file).
 
 ``--token_focus`` (with ``--checkpoint`` of a VolumeDP policy) runs no rollout: it prints where the
 spatial tokens look on the scripted expert's states (``vdp_jax.eval.token_focus``) and writes
@@ -256,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def run(args: types.SimpleNamespace) -> int:
   """Evaluates as the parsed flags ``args`` say; returns the exit status (a bad combination of
-  flags exits 2 through ``cli.usage_error``)."""
+  flags exits 2 through ``cli.usage_error``, a missing or unfinished ``--checkpoint`` exits 2 with
+  one line through ``cli.fail``)."""
   try:
     args.perturbation = envs.Perturbation.parse(args.perturb)
   except ValueError as err:
@@ -282,7 +284,12 @@ def run(args: types.SimpleNamespace) -> int:
 
   told = {}  # what the reports record of the instruction (instruction_embedding)
   if args.checkpoint:
-    env, policy, params, text, config, method, told = load_checkpoint_policy(args.checkpoint, args)
+    try:
+      env, policy, params, text, config, method, told = load_checkpoint_policy(args.checkpoint, args)
+    except (FileNotFoundError, ValueError) as err:
+      # A missing, unfinished or mismatched checkpoint is the input's fault: one line, status 2.
+      message = str(err) if args.checkpoint in str(err) else f"--checkpoint {args.checkpoint}: {err}"
+      cli.fail(PROG, message, 2, error=err)
     named = [(args.name or method, policy, params)]
     if args.token_focus:
       return run_token_focus(env, policy.policy, params, text, config, args, args.name or method)

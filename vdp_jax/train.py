@@ -409,7 +409,9 @@ def parse_flags_or_exit(argv: list[str]) -> list[str]:
 
   from vdp_jax import cli  # pylint: disable=import-outside-toplevel
 
-  rest = cli.parse_or_exit(flags.FLAGS, argv, prog="vdp_jax.train", doc=__doc__, define=_define_flags)
+  rest = cli.parse_or_exit(
+    flags.FLAGS, argv, prog="vdp_jax.train", doc=__doc__, define=_define_flags, config_flags=("config",)
+  )
   return [argv[0], *rest]
 
 
@@ -417,6 +419,8 @@ def main(argv) -> None:
   import sys  # pylint: disable=import-outside-toplevel
 
   from absl import flags  # pylint: disable=import-outside-toplevel
+
+  from vdp_jax import cli  # pylint: disable=import-outside-toplevel
 
   del argv
   flags_ = flags.FLAGS
@@ -428,19 +432,18 @@ def main(argv) -> None:
   try:
     validate_config(config)
   except ValueError as err:
-    print(f"vdp_jax.train: {err}", file=sys.stderr)
-    sys.exit(2)
+    cli.fail("vdp_jax.train", str(err), 2, error=err)
   from absl import logging as absl_logging  # pylint: disable=import-outside-toplevel
 
   # Our progress and warnings at INFO; orbax's per-save INFO chatter would bury the progress bar.
   absl_logging.set_verbosity(absl_logging.WARNING)
   logging.getLogger("vdp_jax").setLevel(logging.INFO)
   if config.eval.every:  # the MJX evaluator's first import of mujoco.mjx, without its missing-Warp notice
-    from vdp_jax import cli  # pylint: disable=import-outside-toplevel
-
     with cli.quiet_missing_warp():
       from vdp_jax import envs  # noqa: F401  # pylint: disable=import-outside-toplevel,unused-import
-  result = train(config, flags_.workdir, stop_at_step=flags_.stop_at_step)
+  advice = "then rerun the same command: it resumes from the last finished checkpoint"
+  with cli.exit_on_disk_full("vdp_jax.train", where=os.path.abspath(flags_.workdir), advice=advice):
+    result = train(config, flags_.workdir, stop_at_step=flags_.stop_at_step)
   if jax.process_index() == 0:
     print(json.dumps({"step": result["step"], "stopped": result["stopped"], **result["metrics"]}))
 

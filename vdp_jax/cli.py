@@ -28,8 +28,11 @@ from __future__ import annotations
 import contextlib
 import errno
 import io
+import logging
 import os
+import re
 import sys
+import threading
 import types
 from typing import Any, Callable, Iterator, NoReturn, Sequence
 
@@ -97,31 +100,80 @@ def disk_full(err: BaseException) -> BaseException | None:
   return None
 
 
+def _disk_full_text(full: BaseException) -> str:
+  """``<reason> writing <file>`` for a disk-full error, the file taken from the OSError or, for
+  tensorstore's errors (orbax's array writes), from the first quoted path in the text."""
+  reason = getattr(full, "strerror", None) or "No space left on device"
+  filename = getattr(full, "filename", None)
+  if not filename:
+    quoted = re.search(r'file "([^"]+)"', str(full))
+    filename = quoted.group(1) if quoted else None
+  if filename:
+    return f"{reason} writing {filename}"
+  text = _flatten(str(full))
+  return text if len(text) <= 300 else text[:300] + "..."
+
+
+class _HoldBackDiskFull(logging.Filter):
+  """Holds back log records whose exception is a full disk (orbax's background save threads log
+  one traceback per thread) and remembers the first; the command reports the fault once."""
+
+  def __init__(self):
+    super().__init__()
+    self.held: BaseException | None = None
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    error = record.exc_info[1] if record.exc_info else None
+    full = disk_full(error) if error is not None else None
+    if full is None:
+      return True
+    self.held = self.held or full
+    return False
+
+
 @contextlib.contextmanager
 def exit_on_disk_full(prog: str, where: str | None = None, advice: str = "") -> Iterator[None]:
-  """Turns a full disk inside the block into one line and exit status 1: the file being written
-  (where the error names one), the directory ``where`` the command writes, and ``advice`` on what
-  to do besides freeing space. Any other exception passes through unchanged."""
+  """Turns a full disk inside the block into one line and exit status 1: the file being written,
+  the directory ``where`` the command writes and ``advice`` on what to do besides freeing space.
+
+  Meanwhile the tracebacks of the same fault in background threads (logged, or raised out of a
+  thread) are held back; if the block ends without the fault reaching it, one warning line says
+  that a background write failed. Any other exception passes through unchanged. Under
+  ``VDP_DEBUG`` nothing is held back."""
+  hold = _HoldBackDiskFull()
+  handlers = [] if debugging() else list(logging.getLogger().handlers)
+  for handler in handlers:
+    handler.addFilter(hold)
+  thread_hook = threading.excepthook
+
+  def quiet_thread_hook(hook_args):
+    full = disk_full(hook_args.exc_value) if hook_args.exc_value is not None else None
+    if full is None:
+      thread_hook(hook_args)
+    else:
+      hold.held = hold.held or full
+
+  if not debugging():
+    threading.excepthook = quiet_thread_hook
   try:
     yield
   except Exception as err:  # pylint: disable=broad-except
     full = disk_full(err)
     if full is None:
       raise
-    reason = getattr(full, "strerror", None) or "No space left on device"
-    filename = getattr(full, "filename", None)
-    if filename:
-      what = f"{reason} writing {filename}"
-    else:
-      text = _flatten(str(full))
-      what = text if len(text) <= 300 else text[:300] + "..."
     place = f"the disk holding {where} is full" if where else "the disk is full"
     advice = f"; {advice}" if advice else ""
-    fail(
-      prog,
-      f"{place} ({what}): free space there or write elsewhere{advice} ({DEBUG_ENV}=1 shows the traceback)",
-      1,
-      error=err,
+    message = f"{place} ({_disk_full_text(full)}): free space there or write elsewhere{advice}"
+    fail(prog, f"{message} ({DEBUG_ENV}=1 shows the traceback)", 1, error=err)
+  finally:
+    threading.excepthook = thread_hook
+    for handler in handlers:
+      handler.removeFilter(hold)
+  if hold.held is not None:
+    print(
+      f"{prog}: warning: a background write failed, the disk is full ({_disk_full_text(hold.held)}); "
+      "the output may be incomplete",
+      file=sys.stderr,
     )
 
 

@@ -127,6 +127,8 @@ def test_quiet_missing_warp_holds_back_only_that_notice(capsys):
   [
     ("vdp_jax.collect", ["--episodes=0", "--dst=/tmp/never"], "--episodes must be >= 1"),
     ("vdp_jax.convert", ["openvla_rlds", "--src=a", "--dst=b", "--keep_failed"], "--keep_failed applies"),
+    ("vdp_jax.train", ["--config=configs/nowhere.py:x", "--workdir=/tmp/never"], "no such config file"),
+    ("vdp_jax.evaluate", ["--checkpoint=/tmp/never/checkpoints"], "no such directory"),
   ],
 )
 def test_python_m_exits_2_with_one_line(module, argv, named):

@@ -210,7 +210,7 @@ def test_exit_on_disk_full_holds_back_background_tracebacks(capsys, monkeypatch)
   assert err.strip().splitlines() == [
     "unrelated, kept",
     "prog: the disk holding /w is full (No space left on device writing /w/metrics.jsonl): free space "
-    "there or write elsewhere; then rerun (VDP_DEBUG=1 shows the traceback)",
+    "on it or write elsewhere; then rerun (VDP_DEBUG=1 shows the traceback)",
   ]
   assert threading.excepthook is thread_hook
 
@@ -306,6 +306,33 @@ def test_train_stops_on_a_full_disk_with_one_line_naming_the_workdir(where, writ
   assert "Traceback" not in proc.stderr, proc.stderr[-4000:]
   assert _message_lines(proc.stderr) == [
     f"vdp_jax.train: the disk holding {workdir} is full (No space left on device writing {workdir}/{written}): "
-    "free space there or write elsewhere; then rerun the same command: it resumes from the last finished "
+    "free space on it or write elsewhere; then rerun the same command: it resumes from the last finished "
     "checkpoint (VDP_DEBUG=1 shows the traceback)"
   ], proc.stderr[-4000:]
+
+
+def test_run_app_commands_name_their_output_directory_on_a_full_disk(tmp_path):
+  """Through ``cli.run_app`` (evaluate, collect, convert): status 1 and one line naming --out."""
+  code = """
+import errno, os
+from absl import flags
+from vdp_jax import cli
+
+def define(flag_values):
+  flags.DEFINE_string("out", None, "reports", flag_values=flag_values)
+
+def run(args):
+  with open(os.path.join(args.out, "report.json"), "w") as f:
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as f.write's, no file name
+
+cli.run_app(define, run, prog="vdp_jax.evaluate")
+"""
+  env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+  env.pop("VDP_DEBUG", None)
+  proc = subprocess.run(
+    [sys.executable, "-c", code, f"--out={tmp_path}"], env=env, capture_output=True, text=True, timeout=120
+  )
+  assert proc.returncode == 1 and proc.stderr.strip().splitlines() == [
+    f"vdp_jax.evaluate: the disk holding {tmp_path} is full (No space left on device): free space on it or "
+    "write elsewhere (VDP_DEBUG=1 shows the traceback)"
+  ], proc.stderr[-3000:]

@@ -56,6 +56,8 @@ DEBUG_ENV = "VDP_DEBUG"
 
 # errno values of a disk with no room left for the command's output.
 DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+# The flags naming where an entry point writes, for a full disk's message (run_app).
+OUTPUT_FLAGS = ("out", "dst", "workdir")
 # The same faults as the text of errors that carry no errno (tensorstore's, orbax's wrappers).
 DISK_FULL_TEXTS = ("No space left on device", "Disk quota exceeded", "OS error 28")
 
@@ -110,6 +112,8 @@ def _disk_full_text(full: BaseException) -> str:
     filename = quoted.group(1) if quoted else None
   if filename:
     return f"{reason} writing {filename}"
+  if isinstance(full, OSError) and full.strerror:
+    return full.strerror
   text = _flatten(str(full))
   return text if len(text) <= 300 else text[:300] + "..."
 
@@ -163,7 +167,7 @@ def exit_on_disk_full(prog: str, where: str | None = None, advice: str = "") -> 
       raise
     place = f"the disk holding {where} is full" if where else "the disk is full"
     advice = f"; {advice}" if advice else ""
-    message = f"{place} ({_disk_full_text(full)}): free space there or write elsewhere{advice}"
+    message = f"{place} ({_disk_full_text(full)}): free space on it or write elsewhere{advice}"
     fail(prog, f"{message} ({DEBUG_ENV}=1 shows the traceback)", 1, error=err)
   finally:
     threading.excepthook = thread_hook
@@ -328,7 +332,9 @@ def run_app(
   """``python -m`` entry: defines the flags on absl's FLAGS (where absl's own, ``--verbosity`` or
   ``--flagfile``, also parse), parses ``sys.argv`` once and runs ``run(args)`` under
   ``absl.app.run``, logging at WARNING unless ``--verbosity`` says otherwise. ``run``'s result is
-  the exit status when it is an int, else 0."""
+  the exit status when it is an int, else 0. A full disk ends it through ``exit_on_disk_full``,
+  naming the command's output directory: the first of its ``--out``, ``--dst`` or ``--workdir``
+  flags that is set."""
   from absl import app  # pylint: disable=import-outside-toplevel
   from absl import logging as absl_logging  # pylint: disable=import-outside-toplevel
 
@@ -339,7 +345,8 @@ def run_app(
       # Warnings and errors only, as without absl's log handler: INFO from libraries (orbax, MJX's
       # device notice) would bury the command's own output; --verbosity=0 brings it back.
       absl_logging.set_verbosity(absl_logging.WARNING)
-    with exit_on_disk_full(prog):
+    output = next((getattr(args, n) for n in OUTPUT_FLAGS if getattr(args, n, None)), None)
+    with exit_on_disk_full(prog, where=output and os.path.abspath(output)):
       status = run(args)
     return status if isinstance(status, int) else 0
 

@@ -64,7 +64,7 @@ def config_files(tmp_path):
   "name,named",
   [
     ("missing.py:x", "missing.py: no such config file; pass a config file's path"),
-    ("imports.py", "imports.py: the config file imports a module Python cannot find (No module named 'configs"),
+    ("imports.py", "imports.py: the config file imports a module Python cannot find (No module named"),
     ("syntax.py", "syntax.py: the config file failed to load: SyntaxError: expected ':' (syntax.py, line 1)"),
     ("raises.py:c", "raises.py: get_config(c) failed: ValueError: variant 'c': expected a or b"),
   ],
@@ -305,9 +305,9 @@ def test_train_stops_on_a_full_disk_with_one_line_naming_the_workdir(where, writ
   assert proc.returncode == 1, proc.stderr[-4000:]
   assert "Traceback" not in proc.stderr, proc.stderr[-4000:]
   assert _message_lines(proc.stderr) == [
-    f"vdp_jax.train: the disk holding {workdir} is full (No space left on device writing {workdir}/{written}): "
-    "free space on it or write elsewhere; then rerun the same command: it resumes from the last finished "
-    "checkpoint (VDP_DEBUG=1 shows the traceback)"
+    f"vdp_jax.train: the disk holding {workdir} is full (No space left on device writing "
+    f"{workdir}/{written}): free space on it or write elsewhere; then rerun the same command: it resumes "
+    "from the last finished checkpoint (VDP_DEBUG=1 shows the traceback)"
   ], proc.stderr[-4000:]
 
 

@@ -254,7 +254,8 @@ def test_evaluate_serves_a_checkpoint_beside_the_random_baseline(tmp_path, capsy
     evaluate.main(["--checkpoint", str(tmp_path / "missing")])
   err = capsys.readouterr().err
   assert exit_info.value.code == 2 and "Traceback" not in err
-  assert err.strip().splitlines()[-1].startswith(f"vdp_jax.evaluate: --checkpoint '{tmp_path / 'missing'}': no such")
+  missing = tmp_path / "missing"
+  assert err.strip().splitlines()[-1].startswith(f"vdp_jax.evaluate: --checkpoint '{missing}': no such")
 
 
 def test_evaluate_token_focus_needs_a_checkpoint(capsys):

@@ -288,7 +288,8 @@ def parse_or_exit(
       getattr(flag_values[name].value, "lock", None)
     except OSError as err:
       spec = flag_values[name].config_filename
-      fail(prog, _config_file_error(name, spec, err.__cause__ or err) or f"--{name} {spec}: {err}", 2, error=err)
+      message = _config_file_error(name, spec, err.__cause__ or err) or f"--{name} {spec}: {err}"
+      fail(prog, message, 2, error=err)
   return rest
 
 

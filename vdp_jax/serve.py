@@ -35,7 +35,8 @@ executes several actions per chunk sends the frames between chunks with ``infer=
 of ``infer=False`` frames.
 
 The reply is ``{"actions": float32 (action_horizon, 7) in env units (unnormalised),
-"server_timing": {...}}`` (``infer=False``: ``{"observed": True, "server_timing": {...}}``);
+"request_key": [stream, index] (the noise's key, below), "server_timing": {...}}``
+(``infer=False``: ``{"observed": True, "server_timing": {...}}``);
 server_timing holds ``queue_ms`` (enqueued -> batch start), ``infer_ms`` (the batched sampling
 call), ``batch_size`` (requests in the batch), ``padded_batch_size``, ``embed_ms`` (instruction
 text embedding; 0 when cached), ``prepare_ms`` (decode, checks, history) and ``server_ms``
@@ -578,7 +579,8 @@ class PolicyServer:
         finally:
           pending = None
         timing.update(embed_ms=embed_ms, prepare_ms=prepare_ms, server_ms=(time.perf_counter() - received) * 1e3)
-        await connection.send(wire.packb({"actions": actions, "server_timing": timing}))
+        reply = {"actions": actions, "request_key": list(key), "server_timing": timing}
+        await connection.send(wire.packb(reply))
     except ConnectionClosed:
       pass  # the client went away; its request (if any) is dropped by the batcher
     finally:
@@ -719,23 +721,23 @@ class ServerThread:
 def define_flags(flag_values) -> None:
   from absl import flags  # pylint: disable=import-outside-toplevel
 
-  def define(kind, name, default, help_text, **kwargs):
-    getattr(flags, f"DEFINE_{kind}")(name, default, help_text, flag_values=flag_values, **kwargs)
-
-  define("string", "checkpoint", None, "<workdir>/checkpoints (or one step's directory inside it)")
-  define("integer", "step", None, "checkpoint step (default: the latest)")
-  define("string", "host", "127.0.0.1", "address to listen on (0.0.0.0: every interface)")
-  define("integer", "port", 8000, "port to listen on (0: a free one, printed)")
-  define("enum", "sampler", None, "sampler (default: the checkpoint's config.eval.sampler)", enum_values=["ddpm", "ddim"])
-  define("integer", "num_inference_steps", None, "sampling steps (default: config.eval.num_inference_steps)")
-  define("integer", "max_batch", 8, "most requests sampled in one batch")
-  define("float", "max_wait_ms", 5.0, "longest a request waits for others to batch with")
-  define("enum", "pad", "pow2", "pad batches to the next power of two, or always to max_batch", enum_values=list(PAD_MODES))
-  define("integer", "seed", 0, "server seed of the sampling noise (module docstring)")
-  define("list", "cameras", None, "camera names in the policy's order (default: config.data.cameras)")
-  define("string", "text_encoder", "default", "'default' (bundled MiniLM), 'none' (embeddings only) or a directory")
-  define("integer", "max_message_bytes", None, "websocket message limit (default: 4 frames + 1 MiB)")
-  define("boolean", "warmup", True, "compile every batch size before listening")
+  fv = {"flag_values": flag_values}
+  flags.DEFINE_string("checkpoint", None, "<workdir>/checkpoints (or one step's directory inside it)", **fv)
+  flags.DEFINE_integer("step", None, "checkpoint step (default: the latest)", **fv)
+  flags.DEFINE_string("host", "127.0.0.1", "address to listen on (0.0.0.0: every interface)", **fv)
+  flags.DEFINE_integer("port", 8000, "port to listen on (0: a free one, printed)", **fv)
+  flags.DEFINE_enum("sampler", None, ["ddpm", "ddim"], "sampler (default: the checkpoint's config.eval.sampler)", **fv)
+  flags.DEFINE_integer("num_inference_steps", None, "sampling steps (default: config.eval.num_inference_steps)", **fv)
+  flags.DEFINE_integer("max_batch", 8, "most requests sampled in one batch", **fv)
+  flags.DEFINE_float("max_wait_ms", 5.0, "longest a request waits for others to batch with", **fv)
+  flags.DEFINE_enum("pad", "pow2", list(PAD_MODES), "pad a batch to the next power of two, or to max_batch", **fv)
+  flags.DEFINE_integer("seed", 0, "server seed of the sampling noise (module docstring)", **fv)
+  flags.DEFINE_list("cameras", None, "camera names in the policy's order (default: config.data.cameras)", **fv)
+  flags.DEFINE_string(
+    "text_encoder", "default", "'default' (bundled MiniLM), 'none' (embeddings only) or a directory", **fv
+  )
+  flags.DEFINE_integer("max_message_bytes", None, "websocket message limit (default: 4 frames + 1 MiB)", **fv)
+  flags.DEFINE_boolean("warmup", True, "compile every batch size before listening", **fv)
 
 
 def run(args: types.SimpleNamespace) -> int:

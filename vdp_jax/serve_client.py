@@ -16,6 +16,7 @@ history as at an episode start (the server's module docstring).
 
 from __future__ import annotations
 
+import contextlib
 import time
 from typing import Any, Callable
 
@@ -48,7 +49,9 @@ def connect(
   while True:
     attempts += 1
     try:
-      connection = ws_client.connect(uri, compression=None, max_size=None, open_timeout=max(1.0, timeout_s))
+      # Entered as a context manager (websockets >= 17.1 deprecates a bare connect()); close() ends it.
+      opened = ws_client.connect(uri, compression=None, max_size=None, open_timeout=max(1.0, timeout_s))
+      connection = contextlib.ExitStack().enter_context(opened)
       metadata = wire.unpackb(connection.recv())
       return connection, metadata, attempts
     except (OSError, TimeoutError, EOFError, WebSocketException) as err:  # refused, or closed mid-handshake

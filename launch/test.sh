@@ -3,7 +3,7 @@
 # This is the README's test command and exactly what .ci/run calls.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash launch/install.sh "text,data,sim,dev"
+bash launch/install.sh "text,data,sim,serve,dev"
 export JAX_PLATFORMS=cpu
 set +e
 # Two workers, one test file each at a time: the suite is nearly all single-threaded XLA compiles,

@@ -47,8 +47,9 @@ openpi-client raises ``RuntimeError("Error in inference server:\\n<message>")`` 
 connection stays open, its history unchanged. A message over ``max_message_bytes`` closes the
 connection with code 1009 (message too big) and a reason stating the limit.
 
-Batching: requests of all connections are collected until ``max_batch`` are waiting or
-``max_wait_ms`` has passed since the first, and run as one jitted program, padded (with copies
+Batching: requests of all connections are collected until ``max_batch`` are waiting, every open
+connection has one waiting (a lone client waits for nobody), or ``max_wait_ms`` has passed since
+the first, and run as one jitted program, padded (with copies
 of the first row) to the next power of two up to max_batch (``pad="pow2"``: log2(max_batch) + 1
 programs) or always to max_batch (``pad="max"``: one program); the programs compile at startup.
 
@@ -546,6 +547,7 @@ class PolicyServer:
     history = _History(int(self.config.model.obs_horizon))
     index = 0
     pending: asyncio.Future | None = None
+    batcher.connections += 1
     try:
       await connection.send(wire.packb(self.metadata))
       async for message in connection:
@@ -584,6 +586,7 @@ class PolicyServer:
     except ConnectionClosed:
       pass  # the client went away; its request (if any) is dropped by the batcher
     finally:
+      batcher.connections -= 1
       if pending is not None:
         pending.cancel()
 
@@ -602,6 +605,7 @@ class _Batcher:
     self.server = server
     self.pending: collections.deque[_Pending] = collections.deque()
     self.wakeup = asyncio.Event()
+    self.connections = 0  # open connections: when each has a request waiting, none is waited for
     # One worker: batches run one after another, while the event loop keeps receiving.
     self.executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="vdp-serve-batch")
 
@@ -617,7 +621,7 @@ class _Batcher:
       self.wakeup.clear()
       await self.wakeup.wait()
     deadline = time.perf_counter() + self.server.max_wait_ms / 1e3
-    while len(self.pending) < self.server.max_batch:
+    while len(self.pending) < min(self.server.max_batch, max(self.connections, 1)):
       remaining = deadline - time.perf_counter()
       if remaining <= 0:
         break

@@ -101,7 +101,7 @@ def main(argv=None):
 
   def in_process(obs, iters):
     key = jax.random.key(1)
-    call = lambda: np.asarray(  # noqa: E731
+    call = lambda: np.asarray(
       policy.sample_actions(params, obs, key, num_steps=a.num_inference_steps, sampler=a.sampler)
     )
     call()

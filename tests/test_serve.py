@@ -92,12 +92,19 @@ def reference(server, frames, stream, index, embedding=None):
 def test_wire_round_trip_and_format():
   """Arrays travel as openpi-client's {__ndarray__, data, dtype, shape} maps; decoded arrays are
   read-only; object arrays are refused."""
-  obs = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.uint8(7), "s": "text", "n": [1, 2.5, None]}
+  obs = {
+    "a": np.arange(6, dtype=np.float32).reshape(2, 3),
+    "b": np.uint8(7),
+    "s": "text",
+    "n": [1, 2.5, None],
+  }
   data = wire.packb(obs)
   back = wire.unpackb(data)
   np.testing.assert_array_equal(back["a"], obs["a"])
   assert back["a"].dtype == np.float32 and not back["a"].flags.writeable
-  assert back["b"] == 7 and back["b"].dtype == np.uint8 and back["s"] == "text" and back["n"] == [1, 2.5, None]
+  assert (
+    back["b"] == 7 and back["b"].dtype == np.uint8 and back["s"] == "text" and back["n"] == [1, 2.5, None]
+  )
   import msgpack
 
   raw = msgpack.unpackb(data)
@@ -172,20 +179,29 @@ def bad_cases(policy):
   wrong_size = np.zeros((16, 16, 3), np.uint8)
   nan_state = good["state"].copy()
   nan_state[3] = np.nan
-  without = lambda key: {k: v for k, v in good.items() if k != key}  # noqa: E731
+  without = lambda key: {k: v for k, v in good.items() if k != key}
   return [
     (without(f"intrinsics_{CAMERA}"), [f"missing key 'intrinsics_{CAMERA}'", "float32 (3, 3)"]),
     (without(f"extrinsics_{CAMERA}"), [f"missing key 'extrinsics_{CAMERA}'", "float32 (4, 4)"]),
-    ({**good, f"image_{CAMERA}": wrong_size}, [f"'image_{CAMERA}'", "uint8 (32, 32, 3)", "got shape (16, 16, 3) dtype uint8"]),
+    (
+      {**good, f"image_{CAMERA}": wrong_size},
+      [f"'image_{CAMERA}'", "uint8 (32, 32, 3)", "got shape (16, 16, 3) dtype uint8"],
+    ),
     (
       {**good, f"image_{CAMERA}": good[f"image_{CAMERA}"].astype(np.float32)},
       [f"'image_{CAMERA}'", "uint8 (32, 32, 3)", "dtype float32"],
     ),
     ({**good, "state": nan_state}, ["'state'", "finite float32 (8,)", "nan at index [3]"]),
     ({**good, "state": good["state"][:7]}, ["'state'", "float32 (8,)", "got shape (7,)"]),
-    ({**good, "image_left": good[f"image_{CAMERA}"]}, ["'image_left'", "unknown camera 'left'", f"['{CAMERA}']"]),
+    (
+      {**good, "image_left": good[f"image_{CAMERA}"]},
+      ["'image_left'", "unknown camera 'left'", f"['{CAMERA}']"],
+    ),
     (without("state"), ["missing key 'state'"]),
-    ({**good, "observation/state": good["state"]}, ["'observation/state'", "without the 'observation/' prefix"]),
+    (
+      {**good, "observation/state": good["state"]},
+      ["'observation/state'", "without the 'observation/' prefix"],
+    ),
     ({**good, "prompt": ""}, ["'prompt'", "non-empty instruction str", "got ''"]),
     ({**good, "prompt": 3}, ["'prompt'", "expected str", "got int 3"]),
     (without("prompt"), ["missing the instruction", "'prompt'", "'language_embedding' float32 (384,)"]),
@@ -194,7 +210,10 @@ def bad_cases(policy):
       ["'language_embedding'", "float32 (384,)", "got shape (16,)"],
     ),
     ({**good, "language_embedding": np.zeros(384, np.float32)}, ["more than one instruction key"]),
-    ({**good, f"intrinsics_{CAMERA}": good[f"intrinsics_{CAMERA}"].T.copy()}, [f"'intrinsics_{CAMERA}'", "last row"]),
+    (
+      {**good, f"intrinsics_{CAMERA}": good[f"intrinsics_{CAMERA}"].T.copy()},
+      [f"'intrinsics_{CAMERA}'", "last row"],
+    ),
     ({**good, "is_first": "yes"}, ["'is_first'", "expected bool", "got str 'yes'"]),
     ({**good, "seed": -1}, ["'seed'", "[0, 2^32)"]),
     ({**good, "speed": 1}, ["'speed'", "unknown key"]),
@@ -273,6 +292,7 @@ def test_client_reconnects_with_backoff_after_a_server_restart(served):
 def test_missing_or_wrong_checkpoint_exits_2_with_one_line(capsys):
   result = subprocess.run(
     [sys.executable, "-m", "vdp_jax.serve", "--checkpoint=/nonexistent/checkpoints"],
+    check=False,
     capture_output=True,
     text=True,
     cwd=REPO,
@@ -305,7 +325,13 @@ def test_openpi_client_runs_unchanged(served, tmp_path):
   WebsocketClientPolicy and ActionChunkBroker, an error reply as RuntimeError naming the key, the
   same bytes from its msgpack_numpy as from vdp_jax.wire, and the in-process chunk for a seed."""
   server, thread, _ = served
-  made = subprocess.run(["bash", str(REPO / "clients" / "openpi_compat.sh")], capture_output=True, text=True, timeout=600)
+  made = subprocess.run(
+    ["bash", str(REPO / "clients" / "openpi_compat.sh")],
+    check=False,
+    capture_output=True,
+    text=True,
+    timeout=600,
+  )
   assert made.returncode == 0, made.stderr[-2000:]
   python = made.stdout.strip().splitlines()[-1]
   frames = [frame(server.policy, s) for s in range(4)]
@@ -313,12 +339,20 @@ def test_openpi_client_runs_unchanged(served, tmp_path):
   script = tmp_path / "client.py"
   script.write_text(OPENPI_SCRIPT)
   run = subprocess.run(
-    [python, str(script), str(thread.port), str(tmp_path)], capture_output=True, text=True, timeout=300
+    [python, str(script), str(thread.port), str(tmp_path)],
+    check=False,
+    capture_output=True,
+    text=True,
+    timeout=300,
   )
   assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-4000:]
   out = json.loads((tmp_path / "out.json").read_text())
   assert out["metadata"] == json.loads(json.dumps(server.metadata))
-  assert "image_front" in out["error"] and "uint8 (32, 32, 3)" in out["error"] and out["error"].startswith("Error in inference server")
+  assert (
+    "image_front" in out["error"]
+    and "uint8 (32, 32, 3)" in out["error"]
+    and out["error"].startswith("Error in inference server")
+  )
   their_bytes = (tmp_path / "packed.bin").read_bytes()
   ours = wire.packb(dict(frames[0], prompt=PROMPT))
   assert their_bytes == ours
@@ -333,7 +367,7 @@ def test_openpi_client_runs_unchanged(served, tmp_path):
   np.testing.assert_allclose(result["seeded"], reference(server, [f[0], f[0]], 0, 99), atol=1e-5)
 
 
-OPENPI_SCRIPT = r'''
+OPENPI_SCRIPT = r"""
 import json, sys
 import numpy as np
 from openpi_client import action_chunk_broker, msgpack_numpy, websocket_client_policy
@@ -372,4 +406,4 @@ seeded = policy.infer(dict(frames[0], prompt=prompt, is_first=True, seed=99))["a
 np.savez(f"{out}/actions.npz", chunks=np.array(chunks), broker=np.array(broker_rows), seeded=seeded)
 with open(f"{out}/out.json", "w") as f:
   json.dump({"metadata": meta, "error": error}, f)
-'''
+"""

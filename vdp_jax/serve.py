@@ -71,11 +71,11 @@ import itertools
 import math
 import os
 import signal
-import sys
 import threading
 import time
 import types
-from typing import Any, Callable, Mapping
+from collections.abc import Callable, Mapping
+from typing import Any, Self
 
 import jax
 import numpy as np
@@ -194,7 +194,9 @@ class FrameSpec:
       try:
         value = np.asarray(value, np.float64)
       except (TypeError, ValueError):
-        raise BadRequest(f"observation[{key!r}]: expected {expected}, got a list that is not numeric") from None
+        raise BadRequest(
+          f"observation[{key!r}]: expected {expected}, got a list that is not numeric"
+        ) from None
     if not isinstance(value, np.ndarray):
       raise BadRequest(f"observation[{key!r}]: expected {expected}, got {_describe(value)}")
     dtype_ok = (
@@ -276,7 +278,9 @@ class FrameSpec:
     if seed is not None:
       if isinstance(seed, np.ndarray) and seed.shape == () and np.issubdtype(seed.dtype, np.integer):
         seed = seed[()]
-      if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
+      if (
+        isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32
+      ):
         raise BadRequest(f"observation['seed']: expected an int in [0, 2^32), got {_describe(seed)}")
       seed = int(seed)
     return Frame(
@@ -436,7 +440,9 @@ class PolicyServer:
     def one(params, row, pair):
       key = jax.random.fold_in(jax.random.fold_in(base, pair[0]), pair[1])
       obs = jax.tree.map(lambda x: x[None], row)
-      return policy.sample_actions(params, obs, key, num_steps=self.num_inference_steps, sampler=self.sampler)[0]
+      return policy.sample_actions(
+        params, obs, key, num_steps=self.num_inference_steps, sampler=self.sampler
+      )[0]
 
     # One key per row (vmap), so that a row's noise does not depend on the rows batched with it.
     self._sample = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
@@ -477,7 +483,9 @@ class PolicyServer:
     }
 
   # ----------------------------------------------------------------------------- compute
-  def sample_rows(self, rows: list[dict[str, np.ndarray]], keys: list[tuple[int, int]]) -> tuple[np.ndarray, int]:
+  def sample_rows(
+    self, rows: list[dict[str, np.ndarray]], keys: list[tuple[int, int]]
+  ) -> tuple[np.ndarray, int]:
     """Action chunks (len(rows), Ha, 7) float32 for observation rows (no batch axis) and their
     (stream, index) key pairs, as one padded batch; returns (chunks, padded batch size)."""
     n = len(rows)
@@ -507,8 +515,10 @@ class PolicyServer:
       start = time.perf_counter()
       try:
         vector = np.asarray(self.encoder.embed([text]), np.float32)[0]
-      except Exception as err:  # pylint: disable=broad-except
-        raise BadRequest(f"observation[{key!r}]: the text encoder cannot embed {text[:60]!r}: {err}") from None
+      except Exception as err:  # noqa: BLE001 (a bad request or client must not stop the server)
+        raise BadRequest(
+          f"observation[{key!r}]: the text encoder cannot embed {text[:60]!r}: {err}"
+        ) from None
       if vector.shape != (self.spec.text_dim,) or not np.all(np.isfinite(vector)):
         raise BadRequest(
           f"observation[{key!r}]: the text encoder gave {_describe(vector)} (finite float32 "
@@ -540,7 +550,7 @@ class PolicyServer:
       task.cancel()
       batcher.close()
 
-  async def _handle(self, batcher: "_Batcher", connection) -> None:
+  async def _handle(self, batcher: _Batcher, connection) -> None:
     from websockets.exceptions import ConnectionClosed  # pylint: disable=import-outside-toplevel
 
     stream = next(self._connections)
@@ -553,7 +563,9 @@ class PolicyServer:
       async for message in connection:
         received = time.perf_counter()
         if isinstance(message, str):
-          await connection.send("request: expected one binary msgpack frame (openpi-client's packb), got a text frame")
+          await connection.send(
+            "request: expected one binary msgpack frame (openpi-client's packb), got a text frame"
+          )
           continue
         try:
           frame = self.spec.parse(_decode(message))
@@ -572,15 +584,19 @@ class PolicyServer:
         key = (0, frame.seed) if frame.seed is not None else (stream, index)
         index += 1
         pending = asyncio.get_running_loop().create_future()
-        batcher.submit(_Pending(history.observation(embedding, self.spec.depth), *key, pending, time.perf_counter()))
+        batcher.submit(
+          _Pending(history.observation(embedding, self.spec.depth), *key, pending, time.perf_counter())
+        )
         try:
           actions, timing = await pending
-        except Exception as err:  # pylint: disable=broad-except
+        except Exception as err:  # noqa: BLE001 (a bad request or client must not stop the server)
           await connection.send(f"internal error while sampling actions: {type(err).__name__}: {err}")
           continue
         finally:
           pending = None
-        timing.update(embed_ms=embed_ms, prepare_ms=prepare_ms, server_ms=(time.perf_counter() - received) * 1e3)
+        timing.update(
+          embed_ms=embed_ms, prepare_ms=prepare_ms, server_ms=(time.perf_counter() - received) * 1e3
+        )
         reply = {"actions": actions, "request_key": list(key), "server_timing": timing}
         await connection.send(wire.packb(reply))
     except ConnectionClosed:
@@ -594,8 +610,10 @@ class PolicyServer:
 def _decode(message: bytes) -> Any:
   try:
     return wire.unpackb(message)
-  except Exception as err:  # pylint: disable=broad-except
-    raise BadRequest(f"request: not a msgpack message in openpi-client's format ({type(err).__name__}: {err})") from None
+  except Exception as err:  # noqa: BLE001 (a bad request or client must not stop the server)
+    raise BadRequest(
+      f"request: not a msgpack message in openpi-client's format ({type(err).__name__}: {err})"
+    ) from None
 
 
 class _Batcher:
@@ -644,7 +662,7 @@ class _Batcher:
         actions, size = await loop.run_in_executor(
           self.executor, self.server.sample_rows, [i.row for i in items], [(i.stream, i.index) for i in items]
         )
-      except Exception as err:  # pylint: disable=broad-except
+      except Exception as err:  # noqa: BLE001 (a bad request or client must not stop the server)
         for item in items:
           if not item.future.done():
             item.future.set_exception(err)
@@ -674,8 +692,8 @@ def _text_encoder(spec: Any):
 class ServerThread:
   """A PolicyServer's event loop in a daemon thread (tests, benchmarks, notebooks).
 
-      with ServerThread(server, port=0) as thread:   # port 0: a free port, then thread.port
-        ...
+  with ServerThread(server, port=0) as thread:   # port 0: a free port, then thread.port
+    ...
   """
 
   def __init__(self, server: PolicyServer, host: str = "127.0.0.1", port: int = 0):
@@ -686,7 +704,7 @@ class ServerThread:
     self._error: BaseException | None = None
     self._thread: threading.Thread | None = None
 
-  def start(self, timeout_s: float = 60.0) -> "ServerThread":
+  def start(self, timeout_s: float = 60.0) -> ServerThread:
     def bound(port):
       self.port = port
       self._ready.set()
@@ -698,7 +716,7 @@ class ServerThread:
     def target():
       try:
         asyncio.run(main())
-      except BaseException as err:  # pylint: disable=broad-except
+      except BaseException as err:  # noqa: BLE001 (start() raises it in the caller)
         self._error = err
         self._ready.set()
 
@@ -714,7 +732,7 @@ class ServerThread:
       self._loop.call_soon_threadsafe(self._stop.set)
       self._thread.join(timeout_s)
 
-  def __enter__(self) -> "ServerThread":
+  def __enter__(self) -> Self:
     return self.start()
 
   def __exit__(self, *exc) -> None:
@@ -730,13 +748,21 @@ def define_flags(flag_values) -> None:
   flags.DEFINE_integer("step", None, "checkpoint step (default: the latest)", **fv)
   flags.DEFINE_string("host", "127.0.0.1", "address to listen on (0.0.0.0: every interface)", **fv)
   flags.DEFINE_integer("port", 8000, "port to listen on (0: a free one, printed)", **fv)
-  flags.DEFINE_enum("sampler", None, ["ddpm", "ddim"], "sampler (default: the checkpoint's config.eval.sampler)", **fv)
-  flags.DEFINE_integer("num_inference_steps", None, "sampling steps (default: config.eval.num_inference_steps)", **fv)
+  flags.DEFINE_enum(
+    "sampler", None, ["ddpm", "ddim"], "sampler (default: the checkpoint's config.eval.sampler)", **fv
+  )
+  flags.DEFINE_integer(
+    "num_inference_steps", None, "sampling steps (default: config.eval.num_inference_steps)", **fv
+  )
   flags.DEFINE_integer("max_batch", 8, "most requests sampled in one batch", **fv)
   flags.DEFINE_float("max_wait_ms", 5.0, "longest a request waits for others to batch with", **fv)
-  flags.DEFINE_enum("pad", "pow2", list(PAD_MODES), "pad a batch to the next power of two, or to max_batch", **fv)
+  flags.DEFINE_enum(
+    "pad", "pow2", list(PAD_MODES), "pad a batch to the next power of two, or to max_batch", **fv
+  )
   flags.DEFINE_integer("seed", 0, "server seed of the sampling noise (module docstring)", **fv)
-  flags.DEFINE_list("cameras", None, "camera names in the policy's order (default: config.data.cameras)", **fv)
+  flags.DEFINE_list(
+    "cameras", None, "camera names in the policy's order (default: config.data.cameras)", **fv
+  )
   flags.DEFINE_string(
     "text_encoder", "default", "'default' (bundled MiniLM), 'none' (embeddings only) or a directory", **fv
   )

@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import contextlib
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any, Self
 
 from vdp_jax import wire
 
@@ -58,7 +59,9 @@ def connect(
       last = err
     remaining = deadline - time.monotonic()
     if remaining <= 0:
-      raise ConnectionError(f"{uri}: no policy server after {attempts} attempts in {timeout_s} s; last error: {last!r}")
+      raise ConnectionError(
+        f"{uri}: no policy server after {attempts} attempts in {timeout_s} s; last error: {last!r}"
+      )
     sleep(min(delay, remaining))
     delay = min(2 * delay, max_backoff_s)
 
@@ -114,10 +117,10 @@ class Client:
   def close(self) -> None:
     try:
       self._connection.close()
-    except Exception:  # pylint: disable=broad-except
+    except Exception:  # noqa: BLE001, S110 (closing a connection already gone)
       pass  # already gone
 
-  def __enter__(self) -> "Client":
+  def __enter__(self) -> Self:
     return self
 
   def __exit__(self, *exc) -> None:

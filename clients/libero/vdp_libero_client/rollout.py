@@ -12,6 +12,7 @@ or after the step limit.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import multiprocessing
@@ -173,6 +174,8 @@ def _connect(settings: Settings):
 
 
 def _init_worker(settings: Settings):
+  """Connects this process, on its first episode: a failing Pool initializer is retried forever,
+  a failing task reaches the caller."""
   os.environ.setdefault("MUJOCO_GL", "egl")
   client = _connect(settings)
   meta = client.get_server_metadata()
@@ -189,7 +192,9 @@ def to_env_action(action: np.ndarray, meta: dict[str, Any]) -> np.ndarray:
   return out
 
 
-def run_episode(job: Job) -> dict[str, Any]:
+def run_episode(job: Job, settings: Settings) -> dict[str, Any]:
+  if "client" not in _STATE:
+    _init_worker(settings)
   settings, client, meta, slot = (_STATE[k] for k in ("settings", "client", "meta", "slot"))
   cameras, image_hw, execute = meta["cameras"], tuple(meta["image_size"]), int(meta["execute"])
   t0 = time.monotonic()
@@ -302,8 +307,8 @@ def run_jobs(jobs: list[Job], settings: Settings, num_envs: int) -> tuple[list[d
   fork); returns (episode results, server metadata)."""
   ctx = multiprocessing.get_context("spawn")
   results: list[dict[str, Any]] = []
-  with ctx.Pool(processes=max(1, min(num_envs, len(jobs))), initializer=_init_worker, initargs=(settings,)) as pool:
-    for i, result in enumerate(pool.imap_unordered(run_episode, jobs)):
+  with ctx.Pool(processes=max(1, min(num_envs, len(jobs)))) as pool:
+    for i, result in enumerate(pool.imap_unordered(functools.partial(run_episode, settings=settings), jobs)):
       results.append(result)
       print(
         f"[{i + 1}/{len(jobs)}] {result['task']} episode {result['episode']}: "

@@ -38,7 +38,12 @@ def run_client(python: str, code: str, *args: str, timeout: int = 300) -> subpro
   for key in ("PYTHONPATH", "JAX_PLATFORMS", "VIRTUAL_ENV"):
     env.pop(key, None)
   return subprocess.run(
-    [python, "-c", textwrap.dedent(code), *args], capture_output=True, text=True, timeout=timeout, env=env, check=False
+    [python, "-c", textwrap.dedent(code), *args],
+    capture_output=True,
+    text=True,
+    timeout=timeout,
+    env=env,
+    check=False,
   )
 
 
@@ -105,7 +110,9 @@ def test_observation_matches_the_converter(observed):
     from scipy.spatial.transform import Rotation
 
     np.testing.assert_allclose(
-      Rotation.from_rotvec(state[3:6]).as_matrix(), Rotation.from_quat(pose["eef_quat"]).as_matrix(), atol=1e-5
+      Rotation.from_rotvec(state[3:6]).as_matrix(),
+      Rotation.from_quat(pose["eef_quat"]).as_matrix(),
+      atol=1e-5,
     )
     wrist = libero.eye_in_hand_extrinsics(state[None, :3], state[None, 3:6], cams["eye_in_hand_offset"])[0]
     np.testing.assert_allclose(frame["extrinsics_wrist"], wrist, atol=1e-4)
@@ -132,7 +139,9 @@ def test_end_effector_projects_onto_the_gripper(observed):
     assert nearest < 2.0, f"eef pixel ({u:.1f}, {v:.1f}): nearest gripper pixel {nearest:.1f} px away"
     row, col = int(v), int(u)
     window = mask[max(0, row - 2) : row + 3, max(0, col - 2) : col + 3]
-    assert window.mean() > 0.4, f"eef pixel ({u:.1f}, {v:.1f}): gripper in {window.mean():.0%} of the 5x5 around it"
+    assert window.mean() > 0.4, (
+      f"eef pixel ({u:.1f}, {v:.1f}): gripper in {window.mean():.0%} of the 5x5 around it"
+    )
     # A point 10 cm to the side of the eef is off the gripper: the check can fail.
     side = (np.asarray(pose["eef_pos"]) + [0.0, 0.1, 0.0]) @ E[:3, :3].T + E[:3, 3]
     su, sv = (side @ K128.T)[:2] / (side @ K128.T)[2]
@@ -174,12 +183,17 @@ def test_suite_without_libero_says_what_is_missing(client_python, tmp_path):
   """No LIBERO here: exit 2, one line naming the package and how to install it, nothing written."""
   out = tmp_path / "out"
   proc = run_client(
-    client_python, "import sys; from vdp_libero_client.__main__ import main; sys.exit(main())",
-    "--suite=libero_spatial", f"--out={out}", "--port=1",
+    client_python,
+    "import sys; from vdp_libero_client.__main__ import main; sys.exit(main())",
+    "--suite=libero_spatial",
+    f"--out={out}",
+    "--port=1",
   )
   assert proc.returncode == 2, proc.stderr
   lines = proc.stderr.strip().splitlines()
-  assert len(lines) == 1 and "libero" in lines[0] and "pip install" in lines[0] and "assets" in lines[0], lines
+  assert len(lines) == 1 and "libero" in lines[0] and "pip install" in lines[0] and "assets" in lines[0], (
+    lines
+  )
   assert not out.exists()
 
 
@@ -192,7 +206,10 @@ def make_checkpoint(directory: pathlib.Path) -> pathlib.Path:
   params = policy_reference.params_for(policy)
   stats = {
     "action": {"min": [-0.5] * 6 + [-1.0], "max": [0.5] * 6 + [1.0]},
-    "state": {"min": [-0.5, -0.5, 0.5, -3.2, -3.2, -3.2, -0.05, -0.05], "max": [0.5, 0.5, 1.5, 3.2, 3.2, 3.2, 0.05, 0.05]},
+    "state": {
+      "min": [-0.5, -0.5, 0.5, -3.2, -3.2, -3.2, -0.05, -0.05],
+      "max": [0.5, 0.5, 1.5, 3.2, 3.2, 3.2, 0.05, 0.05],
+    },
   }
   ckpt = checkpoint.Checkpointer(directory, keep_best=0, async_save=False)
   ckpt.save(1, {"step": jnp.int32(1), "params": params, "ema_params": params}, config, stats)
@@ -211,22 +228,42 @@ def test_robosuite_episodes_through_the_server(client_python, tmp_path):
   directory = make_checkpoint(tmp_path / "checkpoints")
   port = free_port()
   server = subprocess.Popen(
-    [sys.executable, "-m", "vdp_jax.serve", f"--checkpoint={directory}", f"--port={port}",
-     "--num_inference_steps=2", "--max_batch=2"],
-    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    [
+      sys.executable,
+      "-m",
+      "vdp_jax.serve",
+      f"--checkpoint={directory}",
+      f"--port={port}",
+      "--num_inference_steps=2",
+      "--max_batch=2",
+    ],
+    stdout=subprocess.PIPE,
+    stderr=subprocess.STDOUT,
+    text=True,
   )
   out = tmp_path / "eval"
   try:
     proc = run_client(
-      client_python, "import sys; from vdp_libero_client.__main__ import main; sys.exit(main())",
-      "--robosuite_env=Lift", "--episodes=2", "--num_envs=2", "--max_steps=12", "--settle_steps=2",
-      "--render_size=64", f"--port={port}", f"--out={out}", "--videos=1", "--connect_timeout_s=150",
+      client_python,
+      "import sys; from vdp_libero_client.__main__ import main; sys.exit(main())",
+      "--robosuite_env=Lift",
+      "--episodes=2",
+      "--num_envs=2",
+      "--max_steps=12",
+      "--settle_steps=2",
+      "--render_size=64",
+      f"--port={port}",
+      f"--out={out}",
+      "--videos=1",
+      "--connect_timeout_s=150",
       timeout=300,
     )
   finally:
     server.terminate()
     log = server.communicate(timeout=30)[0]
-  assert proc.returncode == 0, f"client:\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}\nserver:\n{log[-3000:]}"
+  assert proc.returncode == 0, (
+    f"client:\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}\nserver:\n{log[-3000:]}"
+  )
   report = json.loads((out / "Lift.json").read_text())
   assert report["episodes"] == 2 and len(report["success"]) == 2 and report["seeds"] == [0, 1]
   lo, hi = report["success_ci95"]

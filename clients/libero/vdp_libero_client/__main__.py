@@ -61,7 +61,10 @@ def main(argv=None) -> int:
   if args.robosuite_env:
     prompt = args.prompt or rollout.ROBOSUITE_PROMPTS.get(args.robosuite_env)
     if not prompt:
-      print(f"--prompt: robosuite env {args.robosuite_env!r} has no default instruction; pass --prompt", file=sys.stderr)
+      print(
+        f"--prompt: robosuite env {args.robosuite_env!r} has no default instruction; pass --prompt",
+        file=sys.stderr,
+      )
       return 2
     episodes = args.episodes or 10
     names = [args.robosuite_env]

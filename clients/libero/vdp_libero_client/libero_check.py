@@ -9,7 +9,8 @@ import json
 import os
 import subprocess
 import sys
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 INSTALL = (
@@ -60,7 +61,9 @@ def missing(suites: Sequence[str]) -> str | None:
   if unknown:
     return f"--suite: unknown LIBERO suite(s) {unknown}; expected some of {list(SUITES)}"
   if importlib.util.find_spec("libero") is None:
-    return f"LIBERO is not installed: no package `libero` in {python}'s environment; install it with: {install}"
+    return (
+      f"LIBERO is not installed: no package `libero` in {python}'s environment; install it with: {install}"
+    )
   try:
     probe = subprocess.run(
       [python, "-c", _PROBE, json.dumps(list(suites))],
@@ -78,7 +81,9 @@ def missing(suites: Sequence[str]) -> str | None:
     return f"LIBERO: importing it in {python} fails: {tail}"
   found = json.loads(lines[-1])
   if found.get("error") == "config":
-    config = os.path.join(os.environ.get("LIBERO_CONFIG_PATH", os.path.expanduser("~/.libero")), "config.yaml")
+    config = os.path.join(
+      os.environ.get("LIBERO_CONFIG_PATH", os.path.expanduser("~/.libero")), "config.yaml"
+    )
     return (
       f"LIBERO has no config {config}: run `{python} -c 'import libero.libero'` once and answer its "
       "question (N keeps the paths of the clone), then run this again"

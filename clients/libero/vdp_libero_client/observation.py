@@ -22,7 +22,8 @@ both on the same camera.
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -90,7 +91,9 @@ def state(obs: Mapping[str, Any]) -> np.ndarray:
   """(8,) eef position, eef axis-angle, two finger joint positions."""
   for key in ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"):
     if key not in obs:
-      raise KeyError(f"observation: the env gives no {key!r} (has {sorted(obs)}); a Panda with a gripper is needed")
+      raise KeyError(
+        f"observation: the env gives no {key!r} (has {sorted(obs)}); a Panda with a gripper is needed"
+      )
   return np.concatenate(
     [
       np.asarray(obs["robot0_eef_pos"], np.float64),

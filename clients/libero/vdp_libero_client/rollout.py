@@ -18,7 +18,8 @@ import math
 import multiprocessing
 import os
 import time
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -129,7 +130,9 @@ class EnvSlot:
     if key != self.key:
       self.close()
       if job.suite == "robosuite":
-        self.env = make_robosuite_env(self.settings.robosuite_env, self.settings.render_hw, self.mujoco_cameras)
+        self.env = make_robosuite_env(
+          self.settings.robosuite_env, self.settings.render_hw, self.mujoco_cameras
+        )
       else:
         self.env, self.init_states = libero_check.make_env(
           job.suite, job.task_id, self.settings.render_hw, self.mujoco_cameras
@@ -164,7 +167,7 @@ def _connect(settings: Settings):
   while True:
     try:
       return websocket_client_policy.WebsocketClientPolicy(host=settings.host, port=settings.port)
-    except Exception as e:  # noqa: BLE001  (any failure to connect is retried until the deadline)
+    except Exception as e:  # any failure to connect is retried until the deadline
       if time.monotonic() > deadline:
         raise ConnectionError(
           f"no policy server at ws://{settings.host}:{settings.port} after {settings.connect_timeout_s:.0f}s "
@@ -215,7 +218,9 @@ def run_episode(job: Job, settings: Settings) -> dict[str, Any]:
       )
       actions = np.asarray(reply["actions"])
       if actions.ndim != 2 or actions.shape[1] != 7 or not np.isfinite(actions).all():
-        raise ValueError(f"server reply: expected finite actions (Ha, 7), got {actions.dtype} {actions.shape}")
+        raise ValueError(
+          f"server reply: expected finite actions (Ha, 7), got {actions.dtype} {actions.shape}"
+        )
       plan = list(actions[:execute])
       chunks += 1
       server_ms.append(float(reply.get("server_timing", {}).get("server_ms", float("nan"))))
@@ -228,7 +233,9 @@ def run_episode(job: Job, settings: Settings) -> dict[str, Any]:
       break
   video = None
   if job.video and frames:
-    video = os.path.join("videos", f"{job.task}_ep{job.episode:03d}_{'success' if success else 'failure'}.gif")
+    video = os.path.join(
+      "videos", f"{job.task}_ep{job.episode:03d}_{'success' if success else 'failure'}.gif"
+    )
     write_video(frames, os.path.join(settings.out, video))
   return {
     "suite": job.suite,
@@ -264,7 +271,9 @@ def summarize(name: str, results: list[dict[str, Any]], meta: dict[str, Any], se
   wins, trials = sum(r["success"] for r in results), len(results)
   per_task = {}
   for r in results:
-    entry = per_task.setdefault(r["task"], {"task_id": r["task_id"], "instruction": r["instruction"], "s": 0, "n": 0})
+    entry = per_task.setdefault(
+      r["task"], {"task_id": r["task_id"], "instruction": r["instruction"], "s": 0, "n": 0}
+    )
     entry["s"] += int(r["success"])
     entry["n"] += 1
   return {
@@ -296,13 +305,17 @@ def summarize(name: str, results: list[dict[str, Any]], meta: dict[str, Any], se
     "render_size": list(settings.render_hw),
     "execute": meta.get("execute"),
     "action_horizon": meta.get("action_horizon"),
-    "server": {k: meta.get(k) for k in ("method", "cameras", "image_size", "sampler", "num_inference_steps", "seed")},
+    "server": {
+      k: meta.get(k) for k in ("method", "cameras", "image_size", "sampler", "num_inference_steps", "seed")
+    },
     "errors": [],
     **extra,
   }
 
 
-def run_jobs(jobs: list[Job], settings: Settings, num_envs: int) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+def run_jobs(
+  jobs: list[Job], settings: Settings, num_envs: int
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
   """Runs the jobs on ``num_envs`` env processes (spawned: MuJoCo's GL contexts do not survive a
   fork); returns (episode results, server metadata)."""
   ctx = multiprocessing.get_context("spawn")
@@ -330,7 +343,10 @@ def write_json(path: str, data: Any) -> None:
 def table(reports: Sequence[dict[str, Any]]) -> str:
   """A per-suite success table (markdown) like the paper's Table I."""
   names = [r["task"] for r in reports]
-  rates = [f"{100 * r['success_rate']:.1f} [{100 * r['success_ci95'][0]:.1f}, {100 * r['success_ci95'][1]:.1f}]" for r in reports]
+  rates = [
+    f"{100 * r['success_rate']:.1f} [{100 * r['success_ci95'][0]:.1f}, {100 * r['success_ci95'][1]:.1f}]"
+    for r in reports
+  ]
   lines = [
     "| policy | " + " | ".join(names) + (" | average |" if len(reports) > 1 else " |"),
     "|---" * (len(names) + 1 + (len(reports) > 1)) + "|",
@@ -340,9 +356,11 @@ def table(reports: Sequence[dict[str, Any]]) -> str:
     row += f" | {100 * float(np.mean([r['success_rate'] for r in reports])):.1f}"
   lines.append(row + " |")
   lines.append("")
-  lines.append("Success rate in %, 95% Wilson interval in brackets; episodes: " + ", ".join(
-    f"{r['task']} {r['episodes']}" for r in reports
-  ) + ".")
+  lines.append(
+    "Success rate in %, 95% Wilson interval in brackets; episodes: "
+    + ", ".join(f"{r['task']} {r['episodes']}" for r in reports)
+    + "."
+  )
   return "\n".join(lines) + "\n"
 
 
@@ -361,7 +379,9 @@ def evaluate(
     jobs = make_jobs(name)
     t0 = time.monotonic()
     results, meta = run_jobs(jobs, settings, num_envs)
-    report = summarize(name, results, meta, settings, {"seconds": time.monotonic() - t0, "num_envs": num_envs})
+    report = summarize(
+      name, results, meta, settings, {"seconds": time.monotonic() - t0, "num_envs": num_envs}
+    )
     write_json(os.path.join(out, f"{name}.json"), report)
     lo, hi = report["success_ci95"]
     print(

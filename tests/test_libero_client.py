@@ -10,14 +10,11 @@ import subprocess
 import sys
 import textwrap
 
-import jax.numpy as jnp
 import numpy as np
-import policy_reference
 import pytest
 
-from vdp_jax import checkpoint, geometry, presets
+from vdp_jax import geometry
 from vdp_jax.convert import libero
-from vdp_jax.models import make_policy
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 INSTALL = REPO / "clients" / "libero" / "install.sh"
@@ -198,23 +195,43 @@ def test_suite_without_libero_says_what_is_missing(client_python, tmp_path):
 
 
 def make_checkpoint(directory: pathlib.Path) -> pathlib.Path:
-  """A tiny VolumeDP checkpoint (random parameters, no training) with the LIBERO cameras."""
-  config = presets.train_config("tiny")
-  config.data.cameras = CAMERAS
-  config.model.num_cameras = len(CAMERAS)
-  policy = make_policy(config.model)
-  params = policy_reference.params_for(policy)
-  stats = {
-    "action": {"min": [-0.5] * 6 + [-1.0], "max": [0.5] * 6 + [1.0]},
-    "state": {
-      "min": [-0.5, -0.5, 0.5, -3.2, -3.2, -3.2, -0.05, -0.05],
-      "max": [0.5, 0.5, 1.5, 3.2, 3.2, 3.2, 0.05, 0.05],
-    },
-  }
-  ckpt = checkpoint.Checkpointer(directory, keep_best=0, async_save=False)
-  ckpt.save(1, {"step": jnp.int32(1), "params": params, "ema_params": params}, config, stats)
-  ckpt.close()
-  return directory
+  """A checkpoint trained for two steps on converter-made LIBERO-layout data: LIBERO HDF5 demos
+  (tests/data/libero_fixture.py) -> `vdp_jax.convert libero` -> `vdp_jax.train` with
+  configs/libero.py's smoke variant and both LIBERO cameras. Returns its checkpoints directory."""
+  from libero_fixture import make_demo, write_libero_hdf5
+
+  from vdp_jax.convert import __main__ as convert_cli
+
+  hdf5 = directory / "put_the_bowl_on_the_plate_demo.hdf5"
+  directory.mkdir(parents=True)
+  write_libero_hdf5(hdf5, [make_demo(seed=seed, num_steps=12) for seed in range(3)])
+  rlds_dir = directory / "rlds"
+  # The default frozen text encoder, so that the server embeds the client's prompt the same way.
+  assert convert_cli.main(["libero", f"--src={hdf5}", f"--dst={rlds_dir}", "--no_progress"]) == 0
+  workdir = directory / "run"
+  train = subprocess.run(
+    [
+      sys.executable,
+      "-m",
+      "vdp_jax.train",
+      f"--config={REPO / 'configs' / 'libero.py'}:spatial,runlocal",
+      f"--workdir={workdir}",
+      f"--config.data.paths=('{rlds_dir}',)",
+      f"--config.data.cameras={CAMERAS!r}",
+      f"--config.model.num_cameras={len(CAMERAS)}",
+      "--config.total_steps=2",
+      "--config.checkpoint.every=2",
+      "--config.data.num_workers=0",
+    ],
+    capture_output=True,
+    text=True,
+    timeout=600,
+    check=False,
+    env={**os.environ, "JAX_PLATFORMS": "cpu"},
+  )
+  assert train.returncode == 0, train.stderr[-4000:]
+  assert json.loads(train.stdout.strip().splitlines()[-1])["step"] == 2
+  return workdir / "checkpoints"
 
 
 def free_port() -> int:
@@ -224,8 +241,9 @@ def free_port() -> int:
 
 
 def test_robosuite_episodes_through_the_server(client_python, tmp_path):
-  """Two Lift episodes in two env processes against one vdp_jax.serve; the report is complete."""
-  directory = make_checkpoint(tmp_path / "checkpoints")
+  """A checkpoint trained on converted LIBERO data serves two Lift episodes in two env processes
+  through one vdp_jax.serve; the report is complete."""
+  directory = make_checkpoint(tmp_path / "trained")
   port = free_port()
   server = subprocess.Popen(
     [

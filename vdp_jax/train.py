@@ -166,6 +166,8 @@ def check_bounds_cover(config: ml_collections.ConfigDict, norm_stats: Mapping[st
 
 # ----------------------------------------------------------------------------- input
 def make_loader(config: ml_collections.ConfigDict, mesh, start_batch: int = 0) -> loader_lib.Loader:
+  from vdp_jax.models import make_policy  # pylint: disable=import-outside-toplevel
+
   d = config.data
   sample = transforms.SampleConfig(
     cameras=tuple(c for c in d.cameras if c),
@@ -175,7 +177,8 @@ def make_loader(config: ml_collections.ConfigDict, mesh, start_batch: int = 0) -
     frames=transforms.FrameConfig(
       image_hw=tuple(config.model.image_hw), augment=d.augment, shift_pad=d.shift_pad, crop_scale=d.crop_scale
     ),
-    depth=config.model.ablation.token_selection == "depth",  # GT-depth ablation (Table IV e)
+    # The method says whether it reads ground-truth depth (VolumeDP's Table IV e token source).
+    depth=schema.DEPTH in make_policy(config.model).obs_keys,
   )
   loader_config = loader_lib.LoaderConfig(
     batch_size=config.batch_size,

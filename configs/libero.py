@@ -9,8 +9,11 @@ Paper settings: one third-person camera (agentview), 256x256 images, two frames 
         --config.data.paths="('data/rlds/libero_spatial',)"
 
 Variants: spatial, object, goal, long; append ',tiny' (CPU-sized model) or ',runlocal' (tiny
-model, 20 steps, batch 4) for a smoke run.
+model, 20 steps, batch 4) for a smoke run. Without a variant (`--config=configs/libero.py`) the
+config is LIBERO-Spatial's, the suite of the paper's first Table I column, and says so on stderr.
 """
+
+import sys
 
 import ml_collections
 
@@ -31,8 +34,18 @@ SUITES = {
 }
 
 
+DEFAULT_SUITE = "spatial"
+
+
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-  """Locked config for `arg` = '<suite>[,tiny|,runlocal]'."""
+  """Locked config for `arg` = '<suite>[,tiny|,runlocal]'; no arg: DEFAULT_SUITE."""
+  if not (arg or "").strip():
+    print(
+      f"configs/libero.py: no suite given, training libero_{DEFAULT_SUITE} "
+      f"(variants: {', '.join(SUITES)}; e.g. --config=configs/libero.py:object)",
+      file=sys.stderr,
+    )
+    arg = DEFAULT_SUITE
   suite, flags = presets.parse_variant(arg, set(SUITES))
   spec = SUITES[suite]
   c = presets.train_config("tiny" if "tiny" in flags else "paper")

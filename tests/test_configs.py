@@ -151,3 +151,11 @@ def test_bad_override_fails_before_any_work(override, named, tmp_path):
   assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
   assert named in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-2000:]
   assert not os.path.exists(workdir)
+
+
+def test_libero_without_a_variant_is_spatial_and_says_so(capsys):
+  c = _get("libero", None)
+  assert c.name == "libero_spatial" and c.data.paths == ("data/rlds/libero_spatial",)
+  assert "no suite given, training libero_spatial" in capsys.readouterr().err
+  assert _get("libero", "object").name == "libero_object"  # the variants stay
+  assert capsys.readouterr().err == ""

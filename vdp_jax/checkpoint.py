@@ -16,6 +16,7 @@ training loop checks after each step; it then saves synchronously and exits (`Pr
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -220,6 +221,18 @@ def config_changes(
   return changed, one_side
 
 
+@contextlib.contextmanager
+def _absl_warnings_off():
+  """Raises the absl logger (orbax logs through it) to ERROR for the duration."""
+  logger = logging.getLogger("absl")
+  previous = logger.level
+  logger.setLevel(logging.ERROR)
+  try:
+    yield
+  finally:
+    logger.setLevel(previous)
+
+
 def read_config(
   directory: str | os.PathLike, step: int | None = None
 ) -> tuple[ml_collections.ConfigDict, dict, int]:
@@ -235,7 +248,9 @@ def read_config(
   directory, step = _step_and_manager_dir(directory, step)
   if not os.path.isdir(directory):
     raise _missing_checkpoint_error(directory)
-  manager = ocp.CheckpointManager(directory, item_names=ITEMS, options=ocp.CheckpointManagerOptions(read_only=True))
+  options = ocp.CheckpointManagerOptions(read_only=True, save_interval_steps=0, create=False)
+  with _absl_warnings_off():  # orbax warns that a read-only manager is read-only, on every open
+    manager = ocp.CheckpointManager(directory, item_names=ITEMS, options=options)
   try:
     steps = list(manager.all_steps())
     step = manager.latest_step() if step is None else step

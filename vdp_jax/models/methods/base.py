@@ -22,6 +22,8 @@ method's parameter tree is the same whatever the split between the two.
 
 from __future__ import annotations
 
+import abc
+
 from typing import Any, ClassVar, Mapping
 
 import flax.linen as nn
@@ -56,7 +58,7 @@ class Aux:
   token_weights: Any = None
 
 
-class Method:
+class Method(abc.ABC):
   """Base of every method: the parts the policy core composes (module docstring).
 
   Class attributes:
@@ -98,11 +100,13 @@ class Method:
     """(X, Y, Z, 3) world centres of the voxels the token weights spread over, or None."""
     return None
 
+  @abc.abstractmethod
   def encoder(self) -> nn.Module:
-    raise NotImplementedError(f"method {self.name!r} defines no encoder")
+    """The observation encoder: ``(obs, state) -> (conditioning, Aux)``."""
 
+  @abc.abstractmethod
   def head(self) -> nn.Module:
-    raise NotImplementedError(f"method {self.name!r} defines no head")
+    """The action head: ``condition(conditioning)`` once per observation, ``(x, t, context)`` per step."""
 
   def aux_loss(self, batch: Mapping[str, jax.Array], aux: Aux) -> tuple[jax.Array | None, dict]:
     """(weighted auxiliary loss or None, its metrics); None where the method has none."""

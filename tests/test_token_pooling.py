@@ -1,4 +1,5 @@
-"""softmax_pool (vdp_jax.ops.token_pooling): XLA reference and Pallas (interpret mode) against float64 numpy."""
+"""softmax_pool and softmax_pool_coverage (vdp_jax.ops.token_pooling): XLA reference and Pallas
+(interpret mode) against float64 numpy, and the token learner on either implementation."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +7,15 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from vdp_jax.ops.token_pooling import softmax_pool, softmax_pool_reference
+from vdp_jax.models import make_policy
+from vdp_jax.ops.token_pooling import (
+  W_MAX_GAP,
+  default_blocks,
+  softmax_pool,
+  softmax_pool_coverage,
+  softmax_pool_reference,
+)
+from vdp_jax.presets import model_config
 
 # (B, N, V, C, block_n, block_v): one token block with several voxel blocks, and several of each.
 SHAPES = [(2, 5, 96, 8, None, 32), (2, 6, 64, 4, 2, 16)]
@@ -150,3 +159,158 @@ def test_bad_shapes_raise(logits_shape, features_shape, block_n, block_v, match)
 def test_unknown_impl_raises():
   with pytest.raises(ValueError, match="impl"):
     softmax_pool(jnp.zeros((1, 2, 4)), jnp.zeros((1, 4, 3)), impl="triton")
+
+
+# ------------------------------------------------------------------ pooling + coverage (aux BCE)
+def _np_coverage(logits, features):
+  """(pooled, log_not_picked) in float64: log(1 - p_v) = sum_n log1p(-min(w, 1 - gap))."""
+  w, pooled = _np_forward(logits, features)
+  return w, pooled, np.sum(np.log1p(-np.minimum(w, 1.0 - W_MAX_GAP)), axis=1)
+
+
+def _np_coverage_vjp(logits, features, g, h):
+  """Hand-derived VJP in float64: u = g . f - h / (1 - w_c), d_logits = w (u - sum_v w u)."""
+  w, _, _ = _np_coverage(logits, features)
+  g, h = g.astype(np.float64), h.astype(np.float64)
+  u = np.einsum("bnc,bvc->bnv", g, features.astype(np.float64)) - h[:, None, :] / (
+    1.0 - np.minimum(w, 1.0 - W_MAX_GAP)
+  )
+  d_logits = w * (u - np.sum(w * u, axis=-1, keepdims=True))
+  return d_logits, np.einsum("bnv,bnc->bvc", w, g)
+
+
+def _coverage(impl, block_n, block_v):
+  return lambda l, f: softmax_pool_coverage(l, f, impl=impl, block_n=block_n, block_v=block_v, interpret=True)
+
+
+# (B, N, V, C, block_n, block_v): several token and voxel tiles; one token tile of odd N.
+COVERAGE_SHAPES = [(2, 6, 64, 4, 2, 16), (1, 5, 96, 3, None, None)]
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+@pytest.mark.parametrize("shape", COVERAGE_SHAPES)
+def test_coverage_forward_and_vjp_match_float64(impl, shape):
+  b, n, v, c, block_n, block_v = shape
+  logits, features, g = _inputs(b, n, v, c, seed=6)
+  h = np.random.default_rng(7).standard_normal((b, v)).astype(np.float32)
+  (pooled, log_not), vjp = jax.vjp(_coverage(impl, block_n, block_v), jnp.asarray(logits), jnp.asarray(features))
+  _, want_pooled, want_log_not = _np_coverage(logits, features)
+  assert pooled.shape == (b, n, c) and log_not.shape == (b, v) and log_not.dtype == jnp.float32
+  np.testing.assert_allclose(np.asarray(pooled), want_pooled, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(log_not), want_log_not, rtol=1e-5, atol=1e-6)
+  d_logits, d_features = vjp((jnp.asarray(g), jnp.asarray(h)))
+  want_logits, want_features = _np_coverage_vjp(logits, features, g, h)
+  np.testing.assert_allclose(np.asarray(d_logits), want_logits, rtol=1e-4, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(d_features), want_features, rtol=1e-4, atol=1e-5)
+
+
+def test_float64_coverage_vjp_matches_finite_differences():
+  # Guards the hand-derived coverage gradient (no weight near the clip, so it is the exact one).
+  logits, features, g = (a.astype(np.float64) for a in _inputs(1, 3, 16, 4, seed=8))
+  h = np.random.default_rng(9).standard_normal((1, 16))
+  d_logits, d_features = _np_coverage_vjp(logits, features, g, h)
+
+  def loss(l, f):
+    _, pooled, log_not = _np_coverage(l, f)
+    return np.sum(pooled * g) + np.sum(log_not * h)
+
+  eps = 1e-6
+  for which, grad, indices in ((0, d_logits, [(0, 0, 0), (0, 1, 7), (0, 2, 15)]), (1, d_features, [(0, 3, 1), (0, 15, 3)])):
+    for idx in indices:
+      up, down = [logits.copy(), features.copy()], [logits.copy(), features.copy()]
+      up[which][idx] += eps
+      down[which][idx] -= eps
+      np.testing.assert_allclose(grad[idx], (loss(*up) - loss(*down)) / (2 * eps), rtol=1e-6, atol=1e-8)
+
+
+def test_coverage_check_grads_pallas():
+  logits, features, _ = _inputs(1, 4, 32, 3, seed=10)
+  h = jnp.asarray(np.random.default_rng(11).standard_normal((1, 32)), jnp.float32)
+  # One scalar of both outputs, so both cotangents are exercised.
+  fn = lambda l, f: (lambda out: jnp.sum(out[0] ** 2) + jnp.sum(out[1] * h))(_coverage("pallas", 2, 8)(l, f))
+  check_grads(fn, (jnp.asarray(logits) / 3.0, jnp.asarray(features)), order=1, modes=["rev"], eps=1e-2, atol=2e-2, rtol=2e-2)
+
+
+def test_coverage_saturated_token_matches_reference():
+  # A token with all its mass on one voxel hits the clip (w = 1 > 1 - gap): the value is clipped,
+  # the gradient straight-through, identically on both paths.
+  logits, features, g = _inputs(1, 4, 32, 3, seed=12)
+  logits[0, 1] = -30.0
+  logits[0, 1, 5] = 30.0
+  h = np.random.default_rng(13).standard_normal((1, 32)).astype(np.float32)
+  results = []
+  for impl in IMPLS:
+    out, vjp = jax.vjp(_coverage(impl, 2, 8), jnp.asarray(logits), jnp.asarray(features))
+    results.append((out, vjp((jnp.asarray(g), jnp.asarray(h)))))
+  (xla_out, xla_grads), (pallas_out, pallas_grads) = results
+  assert np.isfinite(np.asarray(pallas_out[1])).all() and np.asarray(pallas_out[1])[0, 5] < np.log(2 * W_MAX_GAP)
+  for want, got in zip(jax.tree.leaves((xla_out, xla_grads)), jax.tree.leaves((pallas_out, pallas_grads))):
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-4)
+
+
+def test_default_blocks_are_powers_of_two_that_divide():
+  assert default_blocks(200, 64000) == (8, 512)
+  assert default_blocks(8, 512) == (8, 512)
+  assert default_blocks(5, 96) == (1, 32)
+  with pytest.raises(ValueError, match=r"block_v \(24\).*V \(64\)"):
+    softmax_pool_coverage(jnp.zeros((1, 2, 64)), jnp.zeros((1, 64, 3)), block_v=24)
+
+
+# ------------------------------------------------------------------ the token learner on either path
+def _tiny_config(pooling, representation="volume"):
+  c = model_config("tiny")
+  c.decoder.depth = 1
+  c.tokens.num_conv_layers = 1
+  c.backbone.output_stride = 4
+  c.tokens.pooling = pooling
+  c.ablation.representation = representation
+  return c
+
+
+@pytest.mark.parametrize("representation", ["volume", "image"])
+def test_policy_loss_and_gradients_match_between_poolings(representation):
+  """The whole VolumeDP loss (diffusion + aux BCE) and every parameter gradient agree between the
+  XLA pooling and the Pallas kernels (interpret mode), on the same parameters and batch."""
+  policies = {p: make_policy(_tiny_config(p, representation)) for p in ("xla", "pallas")}
+  batch = jax.tree.map(jnp.asarray, policies["xla"].fake_batch(batch_size=2, seed=1))
+  rng = jax.random.key(0)
+  params = jax.jit(policies["xla"].init)(rng)
+  results = {}
+  for name, policy in policies.items():
+    grad_fn = jax.jit(jax.value_and_grad(policy.compute_loss, has_aux=True))
+    results[name] = jax.device_get(grad_fn(params, batch, rng))
+  (xla_loss, xla_metrics), xla_grads = results["xla"]
+  (pallas_loss, pallas_metrics), pallas_grads = results["pallas"]
+  assert xla_metrics["aux_loss"] > 0
+  np.testing.assert_allclose(pallas_metrics["aux_loss"], xla_metrics["aux_loss"], rtol=1e-5)
+  np.testing.assert_allclose(pallas_loss, xla_loss, rtol=1e-5)
+  flat_xla = jax.tree_util.tree_leaves_with_path(xla_grads)
+  for (path, want), got in zip(flat_xla, jax.tree.leaves(pallas_grads)):
+    scale = max(float(np.abs(want).max()), 1e-3)  # leaves whose gradient is ~0 compare absolutely
+    np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-4 * scale, err_msg=jax.tree_util.keystr(path))
+  # The picture of the weights (Fig. 4) still works: it runs the XLA pooling on the same params.
+  weights = policies["pallas"].token_weights(params, batch)
+  np.testing.assert_allclose(np.asarray(weights).sum(axis=tuple(range(2, weights.ndim))), 1.0, rtol=1e-5)
+
+
+def test_unknown_pooling_is_named():
+  with pytest.raises(ValueError, match=r"config.tokens.pooling.*'triton'.*\('xla', 'pallas'\)"):
+    make_policy(_tiny_config("triton"))
+
+
+def test_token_pooling_bench_small(tmp_path):
+  # bench/token_pooling.py end to end on CPU (interpret mode): every row agrees with XLA and is timed.
+  import json
+
+  import scripts
+
+  bench = scripts.load("token_pooling", "bench")
+  out = tmp_path / "token_pooling.json"
+  assert bench.main(["--size=small", "--iters=1", f"--out={out}"]) == 0
+  result = json.loads(out.read_text())
+  assert result["all_agree"] and len(result["rows"]) == 8
+  for row in result["rows"]:
+    assert row["agrees"] and row["ms"] > 0 and row["floor_ms"] > 0 and "error" not in row, row
+  # fwd+bwd moves the logits three times at least; the floor says so.
+  pool = {r["mode"]: r["floor_bytes"] for r in result["rows"] if r["op"] == "pool" and r["impl"] == "xla"}
+  assert pool["fwd+bwd"] > 2 * pool["fwd"]

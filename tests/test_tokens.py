@@ -36,7 +36,8 @@ def test_tokens_shapes_weights_and_pooling_match_numpy():
   shapes = jax.eval_shape(lambda: learner.init(jax.random.PRNGKey(0), f3d, text))
   params = jax.tree.map(lambda s: rng.normal(scale=0.2, size=s.shape).astype(s.dtype), shapes)
   apply = jax.jit(lambda p, f, t: learner.apply(p, f, t, mutable=["intermediates"]))
-  (tokens, weights), variables = apply(params, f3d, text)
+  (tokens, weights, log_not_picked), variables = apply(params, f3d, text)
+  assert log_not_picked is None  # the XLA pooling returns the weights themselves
   assert tokens.shape == (2, NUM_TOKENS, OUT_DIM)
   assert weights.shape == (2, NUM_TOKENS) + GRID
   assert weights.dtype == jnp.float32
@@ -64,7 +65,7 @@ def test_tokens_shapes_weights_and_pooling_match_numpy():
   assert "text_proj" not in same_width["params"]
 
   # Goal-aware: another instruction changes where the tokens look.
-  (_, other_weights), _ = apply(params, f3d, text[::-1])
+  (_, other_weights, _), _ = apply(params, f3d, text[::-1])
   assert np.abs(np.asarray(other_weights) - weights[::-1]).max() > 1e-4
 
 
@@ -79,7 +80,7 @@ def test_token_learner_pointwise_logit_head_matches_numpy():
   )
   shapes = jax.eval_shape(lambda: learner.init(jax.random.PRNGKey(0), f3d, text))
   params = jax.tree.map(lambda s: rng.normal(scale=0.5, size=s.shape).astype(s.dtype), shapes)
-  _, weights = jax.jit(learner.apply)(params, f3d, text)
+  _, weights, _ = jax.jit(learner.apply)(params, f3d, text)
   kernel = np.asarray(params["params"]["conv_0"]["kernel"], np.float64)
   assert kernel.shape == (1, 1, 1, 2 * CHANNELS, NUM_TOKENS)
   x = np.concatenate([f3d, np.broadcast_to(text[:, None, None, None], f3d.shape)], -1).astype(np.float64)

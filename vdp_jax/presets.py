@@ -59,6 +59,9 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
   # neither; the 3^3 logit head is 80% of the model's FLOPs at N = 200 (BENCHMARKS.md).
   c.tokens.kernel = 3
   c.tokens.logit_kernel = 3
+  # "xla": softmax weights materialised (the reference); "pallas": streamed softmax, pooling and the
+  # aux BCE's coverage without (B, N, V) float32 weights (vdp_jax/ops/token_pooling.py). Same values.
+  c.tokens.pooling = "xla"
   c.tokens.aux_weight = 0.1  # weight of the auxiliary BCE on the token weights (Sec. III-B)
   c.tokens.aux_radius = 0.04  # metres around the eef / gripper-change points marked positive
   # Not in the paper: (x, y, z) metres in the end-effector frame of a rigidly held tool's working

@@ -100,6 +100,7 @@ class Policy:
     self.method = METHODS[name](config)
     self.obs_keys = self.method.obs_keys
     self.encoder = self.method.encoder()
+    self.weights_encoder = self.method.weights_encoder()
     self.head = self.method.head()
     self.schedule = diffusion.make_schedule(config.diffusion.num_train_steps, config.diffusion.beta_schedule)
     stats = norm_stats or {}
@@ -382,7 +383,7 @@ class Policy:
 
   @functools.partial(jax.jit, static_argnames=("self",))
   def _token_weights(self, params, obs):
-    _, aux = self.encoder.apply({"params": params}, obs, self._state_in(obs))
+    _, aux = self.weights_encoder.apply({"params": params}, obs, self._state_in(obs))
     return aux.token_weights
 
   def token_weights(self, params, obs: Mapping[str, jax.Array]) -> jax.Array:

@@ -35,12 +35,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from vdp_jax import geometry
+from vdp_jax.ops import token_pooling
 
 Dtype = Any
 
-# Weights are clipped to 1 - _W_MAX_GAP inside log1p(-W) so that a token putting all its
-# mass on one voxel gives a finite log(1 - p); float32 resolves 1 - 1e-6 (ulp ~6e-8).
-_W_MAX_GAP = 1e-6
+POOLING_IMPLS = ("xla", "pallas")
 # log(1 - p) is clipped to <= -_LOG_NOT_MIN_GAP inside log(-expm1(.)) so that a voxel with
 # all weights exactly 0 gives log p = log(1e-20) ~ -46 instead of -inf.
 _LOG_NOT_MIN_GAP = 1e-20
@@ -94,6 +93,10 @@ class SpatialTokenLearner(nn.Module):
     norm_groups: GroupNorm groups; must divide ``hidden``.
     conv_rank: spatial rank of the convolutions: 3 for the volume (B, X, Y, Z, C), 2 for
       the views' feature maps (B, V, h, w, C) of the image-representation ablation.
+    pooling: "xla" (the softmax weights are materialised and returned) or "pallas" (the
+      streamed kernels of ``vdp_jax.ops.token_pooling``: no (B, N, V) float32 weights exist, and
+      only the per-voxel ``log_not_picked`` the auxiliary BCE needs is returned). Same values.
+    coverage: with "pallas", also compute ``log_not_picked`` (needed only by the auxiliary loss).
     dtype: compute dtype of the convolutions and MLP; the softmax and the weighted sum
       over voxels are float32.
     param_dtype: parameter dtype.
@@ -107,11 +110,13 @@ class SpatialTokenLearner(nn.Module):
   logit_kernel: int | None = None
   norm_groups: int = 8
   conv_rank: int = 3
+  pooling: str = "xla"
+  coverage: bool = True
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, f3d: jax.Array, text: jax.Array) -> tuple[jax.Array, jax.Array]:
+  def __call__(self, f3d: jax.Array, text: jax.Array) -> tuple[jax.Array, Any, Any]:
     """Computes spatial tokens.
 
     Args:
@@ -124,7 +129,9 @@ class SpatialTokenLearner(nn.Module):
       tokens: (B, N, out_dim) spatial tokens after the MLP (``dtype``). The pooled tokens
         before the MLP, (B, N, C) float32, are sown as intermediates/'pooled_tokens'.
       weights: (B, N, X, Y, Z) float32 (generally (B, N, *S)), each token's softmax over the
-        voxels (pixels of all views) (sums to 1).
+        voxels (pixels of all views) (sums to 1); None with pooling "pallas".
+      log_not_picked: None with pooling "xla" (``aux_bce_loss`` takes the weights); with "pallas"
+        and ``coverage``, (B, X, Y, Z) float32 (generally (B, *S)) log(1 - p_v) of ``aux_bce_loss``.
     """
     f3d = jnp.asarray(f3d)
     text = jnp.asarray(text)
@@ -142,6 +149,8 @@ class SpatialTokenLearner(nn.Module):
       raise ValueError(f"text: expected (B, C_text) with B = {b}, got {tuple(text.shape)}")
     if self.num_conv_layers < 1:
       raise ValueError(f"num_conv_layers must be >= 1, got {self.num_conv_layers}")
+    if self.pooling not in POOLING_IMPLS:
+      raise ValueError(f"pooling: expected one of {POOLING_IMPLS}, got {self.pooling!r}")
     if self.num_conv_layers > 1 and self.hidden % self.norm_groups:
       raise ValueError(f"hidden ({self.hidden}) must be divisible by norm_groups ({self.norm_groups})")
     num_voxels = math.prod(spatial)
@@ -177,16 +186,23 @@ class SpatialTokenLearner(nn.Module):
     # transpose (a voxel-major (B, V, N) softmax needs ~15 GB of transposes per paper-size step;
     # BENCHMARKS.md, "Where the train step's bytes go").
     logits = jnp.transpose(logits.reshape(b, num_voxels, self.num_tokens), (0, 2, 1))
-    weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)  # (B, N, V)
-    pooled = jnp.einsum(
-      "bnv,bvc->bnc",
-      weights,
-      f3d.reshape(b, num_voxels, channels).astype(jnp.float32),
-      precision=jax.lax.Precision.HIGHEST,
-    )
+    voxel_features = f3d.reshape(b, num_voxels, channels)
+    weights = log_not = None
+    if self.pooling == "xla":
+      weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)  # (B, N, V)
+      pooled = jnp.einsum(
+        "bnv,bvc->bnc", weights, voxel_features.astype(jnp.float32), precision=jax.lax.Precision.HIGHEST
+      )
+      weights = weights.reshape((b, self.num_tokens) + spatial)
+    elif self.coverage:
+      pooled, log_not = token_pooling.softmax_pool_coverage(logits, voxel_features)  # (B, N, C), (B, V)
+      log_not = log_not.reshape((b,) + spatial)
+    else:
+      pooled = token_pooling.softmax_pool(logits, voxel_features, block_v=token_pooling.default_blocks(
+        self.num_tokens, num_voxels)[1])  # (B, N, C)
     self.sow("intermediates", "pooled_tokens", pooled)
     tokens = project_tokens(pooled, self.out_dim, self.dtype, self.param_dtype)
-    return tokens, weights.reshape((b, self.num_tokens) + spatial)
+    return tokens, weights, log_not
 
 
 # ------------------------------------------------------- token-selection ablations
@@ -622,19 +638,25 @@ def aux_bce_loss(weights: jax.Array, mask: jax.Array) -> jax.Array:
   Returns:
     Scalar float32 loss.
   """
-  weights = jnp.asarray(weights).astype(jnp.float32)
-  mask = jnp.asarray(mask).astype(jnp.float32)
+  weights = jnp.asarray(weights)
   if weights.ndim != 5:
     raise ValueError(f"weights: expected (B, N, X, Y, Z), got {tuple(weights.shape)}")
-  expected = (weights.shape[0],) + tuple(weights.shape[2:])
-  if tuple(mask.shape) != expected:
-    raise ValueError(f"mask: expected (B, X, Y, Z) = {expected}, got {tuple(mask.shape)}")
+  return aux_bce_from_log_not_picked(token_pooling.log_not_picked(weights), mask)
+
+
+def aux_bce_from_log_not_picked(log_not_picked: jax.Array, mask: jax.Array) -> jax.Array:
+  """``aux_bce_loss`` from log(1 - p_v) (B, X, Y, Z) (``token_pooling.log_not_picked`` of the
+  weights, or the streamed kernel's output) and the mask (B, X, Y, Z); scalar float32."""
+  log_not_picked = jnp.asarray(log_not_picked).astype(jnp.float32)
+  mask = jnp.asarray(mask).astype(jnp.float32)
+  if log_not_picked.ndim != 4:
+    raise ValueError(f"log_not_picked: expected (B, X, Y, Z), got {tuple(log_not_picked.shape)}")
+  if tuple(mask.shape) != tuple(log_not_picked.shape):
+    raise ValueError(f"mask: expected (B, X, Y, Z) = {tuple(log_not_picked.shape)}, got {tuple(mask.shape)}")
 
   def straight_through(x, clipped):
     return x + jax.lax.stop_gradient(clipped - x)
 
-  w = straight_through(weights, jnp.clip(weights, 0.0, 1.0 - _W_MAX_GAP))
-  log_not_picked = jnp.sum(jnp.log1p(-w), axis=1)  # log(1 - p_v), (B, X, Y, Z)
   safe = straight_through(log_not_picked, jnp.minimum(log_not_picked, -_LOG_NOT_MIN_GAP))
   log_picked = jnp.log(-jnp.expm1(safe))  # log p_v
 

@@ -22,11 +22,33 @@ holds (B, N, V) float32 weights; it writes d_logits (B, N, V) in the logits' dty
 with respect to the logits has to.
 
 ``impl="xla"`` is ``softmax_pool_reference``, exactly what the token learner computes, and stays the
-reference and fallback. Not done yet: the auxiliary class-balanced BCE on p_v = 1 - prod_n (1 - w[n, v])
-(``SpatialTokenLearner.aux_bce_loss``) is not fused into these kernels, so a caller that needs it still
-materialises the weights; the kernels have run only in interpret mode on CPU, and GPU timing is not
-measured yet. The Triton backend needs power-of-two block shapes, so on GPU ``block_n`` must be a power
-of two dividing N (N = 200 needs padding the tokens to 256 or using block_n = 8).
+reference and fallback.
+
+Coverage (``softmax_pool_coverage``). The auxiliary BCE of the token learner
+(``vdp_jax.models.tokens.aux_bce_loss``, Sec. III-B) reads the weights only through the per-voxel
+
+  log_not_picked[b, v] = sum_n log1p(-min(w[b, n, v], 1 - W_MAX_GAP)) = log(1 - p_v),
+
+the log-probability that no token picks voxel v (straight-through clip: the gradient is that of
+log1p(-w) evaluated at the clipped w). ``softmax_pool_coverage`` returns it beside the pooled tokens,
+so the loss needs only (B, V) floats. Pallas forward: the pooling kernel above (pooled, lse), then a
+voxel-major kernel (grid (B, V / block_v), loop over token blocks) that recomputes w from the logits
+and lse and sums log1p(-w) over the tokens. Backward, with h[v] = d_log_not_picked[v] and
+u[n, v] = dL/dw[n, v] = g[n, :] . f[v, :] - h[v] / (1 - w_c[n, v]):
+
+  d_logits[n, v] = w[n, v] * (u[n, v] - delta[n]),   delta[n] = sum_v w u = g[n] . pooled[n] - s[n],
+  s[n] = sum_v w[n, v] h[v] / (1 - w_c[n, v]),       d_features[v, :] = sum_n w[n, v] g[n, :],
+
+s from a token-major streamed kernel, then the voxel-major backward kernel above with the extra
+h-term. The logits are read twice forward and twice backward and d_logits written once: 5 passes of
+(B, N, V) in the logits' dtype (8.2 GB in bf16 at paper size) against the XLA path's float32 weights
+written and re-read in both passes (BENCHMARKS.md, "Where the train step's bytes go").
+
+Verified: every kernel against float64 numpy and ``check_grads`` in interpret mode on CPU
+(tests/test_token_pooling.py). Not verified: the kernels compiled for a GPU. The Triton backend needs
+power-of-two tiles: the loops use ``block_n`` x ``block_v`` tiles (``default_blocks`` picks powers of
+two dividing N and V: 8 x 512 at N = 200, V = 64,000), but the BlockSpecs span all N (200) or all V
+in one block, which Triton may refuse; ``tokens.pooling = "xla"`` is the fallback.
 """
 
 import functools
@@ -35,7 +57,19 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
-__all__ = ["softmax_pool", "softmax_pool_reference"]
+__all__ = [
+  "W_MAX_GAP",
+  "default_blocks",
+  "log_not_picked",
+  "softmax_pool",
+  "softmax_pool_coverage",
+  "softmax_pool_coverage_reference",
+  "softmax_pool_reference",
+]
+
+# Weights are clipped to 1 - W_MAX_GAP inside log1p(-w) so that a token putting all its mass on one
+# voxel gives a finite log(1 - p); float32 resolves 1 - 1e-6 (ulp ~6e-8).
+W_MAX_GAP = 1e-6
 
 
 def softmax_pool_reference(logits, features):
@@ -44,6 +78,46 @@ def softmax_pool_reference(logits, features):
   return jnp.einsum(
     "bnv,bvc->bnc", weights, features.astype(jnp.float32), precision=jax.lax.Precision.HIGHEST
   )
+
+
+def _straight_through(x, clipped):
+  return x + jax.lax.stop_gradient(clipped - x)
+
+
+def log_not_picked(weights, axis=1):
+  """log(1 - p_v) = sum_n log1p(-min(w[n, v], 1 - W_MAX_GAP)) over the token axis, float32.
+
+  The clip is straight-through (the gradient is d log1p(-w) / dw at the clipped w), so a saturated
+  weight still gets a finite gradient. ``weights``: (B, N, *S) token weights; returns (B, *S).
+  """
+  w = jnp.asarray(weights).astype(jnp.float32)
+  w = _straight_through(w, jnp.clip(w, 0.0, 1.0 - W_MAX_GAP))
+  return jnp.sum(jnp.log1p(-w), axis=axis)
+
+
+def softmax_pool_coverage_reference(logits, features):
+  """XLA reference of ``softmax_pool_coverage``: (pooled (B, N, C), log_not_picked (B, V)) float32."""
+  weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
+  pooled = jnp.einsum(
+    "bnv,bvc->bnc", weights, features.astype(jnp.float32), precision=jax.lax.Precision.HIGHEST
+  )
+  return pooled, log_not_picked(weights)
+
+
+def _largest_power_of_two_divisor(n, cap):
+  block = 1
+  while block * 2 <= cap and n % (block * 2) == 0:
+    block *= 2
+  return block
+
+
+def default_blocks(num_tokens, num_voxels):
+  """(block_n, block_v): the largest powers of two up to 8 and 512 dividing N and V.
+
+  Powers of two because the Triton backend tiles only in powers of two; 8 x 512 float32 tiles
+  (16 KB) leave room for the features tile and the accumulators in one program's registers.
+  """
+  return _largest_power_of_two_divisor(num_tokens, 8), _largest_power_of_two_divisor(num_voxels, 512)
 
 
 def _check_shapes(logits, features, block_n=None, block_v=None):
@@ -99,10 +173,14 @@ def _fwd_kernel(logits_ref, feat_ref, pooled_ref, lse_ref, *, block_v):
   lse_ref[...] = m + jnp.log(l)
 
 
-def _bwd_kernel(logits_ref, feat_ref, g_ref, lse_ref, delta_ref, dlogits_ref, dfeat_ref, *, block_n):
-  # Refs: logits (N, block_v), features (block_v, C), g (N, C), lse (N,), delta (N,),
+def _bwd_kernel(logits_ref, feat_ref, g_ref, lse_ref, delta_ref, *refs, block_n, with_coverage):
+  # Refs: logits (N, block_v), features (block_v, C), g (N, C), lse (N,), delta (N,), [h (block_v,)],
   # d_logits (N, block_v), d_features (block_v, C). Each program owns one V block, so d_features
   # needs no cross-program reduction; the loop over token blocks bounds the live (block_n, block_v) tile.
+  if with_coverage:
+    h_ref, dlogits_ref, dfeat_ref = refs
+  else:
+    dlogits_ref, dfeat_ref = refs
   num_n_blocks = logits_ref.shape[0] // block_n
   f = feat_ref[...].astype(jnp.float32)
 
@@ -112,12 +190,39 @@ def _bwd_kernel(logits_ref, feat_ref, g_ref, lse_ref, delta_ref, dlogits_ref, df
     x = logits_ref[rows, :].astype(jnp.float32)
     w = jnp.exp(x - lse_ref[rows][:, None])
     g = g_ref[rows, :].astype(jnp.float32)
-    gf = _dot(g, f.T)  # (block_n, block_v)
-    dlogits_ref[rows, :] = (w * (gf - delta_ref[rows][:, None])).astype(dlogits_ref.dtype)
+    u = _dot(g, f.T)  # dL/dw through the pooling, (block_n, block_v)
+    if with_coverage:  # ... and through log_not_picked (straight-through clip)
+      u = u - h_ref[...][None, :] / (1.0 - jnp.minimum(w, 1.0 - W_MAX_GAP))
+    dlogits_ref[rows, :] = (w * (u - delta_ref[rows][:, None])).astype(dlogits_ref.dtype)
     return dfeat + _dot(w.T, g)
 
   dfeat = jax.lax.fori_loop(0, num_n_blocks, body, jnp.zeros(dfeat_ref.shape, jnp.float32))
   dfeat_ref[...] = dfeat.astype(dfeat_ref.dtype)
+
+
+def _coverage_kernel(logits_ref, lse_ref, out_ref, *, block_n):
+  # Refs: logits (N, block_v), lse (N,), log_not_picked (block_v,): one V block, all tokens.
+  num_n_blocks = logits_ref.shape[0] // block_n
+
+  def body(j, acc):
+    rows = pl.ds(pl.multiple_of(j * block_n, block_n), block_n)
+    w = jnp.exp(logits_ref[rows, :].astype(jnp.float32) - lse_ref[rows][:, None])
+    return acc + jnp.sum(jnp.log1p(-jnp.minimum(w, 1.0 - W_MAX_GAP)), axis=0)
+
+  out_ref[...] = jax.lax.fori_loop(0, num_n_blocks, body, jnp.zeros(out_ref.shape, jnp.float32))
+
+
+def _coverage_rows_kernel(logits_ref, lse_ref, h_ref, s_ref, *, block_v):
+  # Refs: logits (block_n, V), lse (block_n,), h (V,), s (block_n,): s[n] = sum_v w h / (1 - w_c).
+  num_v_blocks = logits_ref.shape[-1] // block_v
+  lse = lse_ref[...]
+
+  def body(i, acc):
+    cols = pl.ds(pl.multiple_of(i * block_v, block_v), block_v)
+    w = jnp.exp(logits_ref[:, cols].astype(jnp.float32) - lse[:, None])
+    return acc + jnp.sum(w * h_ref[cols][None, :] / (1.0 - jnp.minimum(w, 1.0 - W_MAX_GAP)), axis=-1)
+
+  s_ref[...] = jax.lax.fori_loop(0, num_v_blocks, body, jnp.zeros(s_ref.shape, jnp.float32))
 
 
 def _pallas_forward(logits, features, block_n, block_v, interpret):
@@ -139,19 +244,24 @@ def _pallas_forward(logits, features, block_n, block_v, interpret):
   )(logits, features)
 
 
-def _pallas_backward(logits, features, g, lse, delta, block_n, block_v, interpret):
+def _pallas_backward(logits, features, g, lse, delta, block_n, block_v, interpret, h=None):
   b, n, v = logits.shape
   c = features.shape[-1]
+  in_specs = [
+    pl.BlockSpec((None, n, block_v), lambda i, k: (i, 0, k)),
+    pl.BlockSpec((None, block_v, c), lambda i, k: (i, k, 0)),
+    pl.BlockSpec((None, n, c), lambda i, k: (i, 0, 0)),
+    pl.BlockSpec((None, n), lambda i, k: (i, 0)),
+    pl.BlockSpec((None, n), lambda i, k: (i, 0)),
+  ]
+  inputs = [logits, features, g, lse, delta]
+  if h is not None:
+    in_specs.append(pl.BlockSpec((None, block_v), lambda i, k: (i, k)))
+    inputs.append(h)
   return pl.pallas_call(
-    functools.partial(_bwd_kernel, block_n=block_n),
+    functools.partial(_bwd_kernel, block_n=block_n, with_coverage=h is not None),
     grid=(b, v // block_v),
-    in_specs=[
-      pl.BlockSpec((None, n, block_v), lambda i, k: (i, 0, k)),
-      pl.BlockSpec((None, block_v, c), lambda i, k: (i, k, 0)),
-      pl.BlockSpec((None, n, c), lambda i, k: (i, 0, 0)),
-      pl.BlockSpec((None, n), lambda i, k: (i, 0)),
-      pl.BlockSpec((None, n), lambda i, k: (i, 0)),
-    ],
+    in_specs=in_specs,
     out_specs=[
       pl.BlockSpec((None, n, block_v), lambda i, k: (i, 0, k)),
       pl.BlockSpec((None, block_v, c), lambda i, k: (i, k, 0)),
@@ -161,7 +271,38 @@ def _pallas_backward(logits, features, g, lse, delta, block_n, block_v, interpre
       jax.ShapeDtypeStruct(features.shape, features.dtype),
     ],
     interpret=interpret,
-  )(logits, features, g, lse, delta)
+  )(*inputs)
+
+
+def _pallas_coverage(logits, lse, block_n, block_v, interpret):
+  b, n, v = logits.shape
+  return pl.pallas_call(
+    functools.partial(_coverage_kernel, block_n=block_n),
+    grid=(b, v // block_v),
+    in_specs=[
+      pl.BlockSpec((None, n, block_v), lambda i, k: (i, 0, k)),
+      pl.BlockSpec((None, n), lambda i, k: (i, 0)),
+    ],
+    out_specs=pl.BlockSpec((None, block_v), lambda i, k: (i, k)),
+    out_shape=jax.ShapeDtypeStruct((b, v), jnp.float32),
+    interpret=interpret,
+  )(logits, lse)
+
+
+def _pallas_coverage_rows(logits, lse, h, block_n, block_v, interpret):
+  b, n, v = logits.shape
+  return pl.pallas_call(
+    functools.partial(_coverage_rows_kernel, block_v=block_v),
+    grid=(b, n // block_n),
+    in_specs=[
+      pl.BlockSpec((None, block_n, v), lambda i, j: (i, j, 0)),
+      pl.BlockSpec((None, block_n), lambda i, j: (i, j)),
+      pl.BlockSpec((None, v), lambda i, j: (i, 0)),
+    ],
+    out_specs=pl.BlockSpec((None, block_n), lambda i, j: (i, j)),
+    out_shape=jax.ShapeDtypeStruct((b, n), jnp.float32),
+    interpret=interpret,
+  )(logits, lse, h)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
@@ -185,6 +326,29 @@ def _softmax_pool_pallas_bwd(block_n, block_v, interpret, residuals, g):
 _softmax_pool_pallas.defvjp(_softmax_pool_pallas_fwd, _softmax_pool_pallas_bwd)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _softmax_pool_coverage_pallas(logits, features, block_n, block_v, interpret):
+  return _softmax_pool_coverage_pallas_fwd(logits, features, block_n, block_v, interpret)[0]
+
+
+def _softmax_pool_coverage_pallas_fwd(logits, features, block_n, block_v, interpret):
+  # All tokens in one program of the pooling kernel: the features are read once per sample.
+  pooled, lse = _pallas_forward(logits, features, logits.shape[1], block_v, interpret)
+  coverage = _pallas_coverage(logits, lse, block_n, block_v, interpret)
+  return (pooled, coverage), (logits, features, pooled, lse)
+
+
+def _softmax_pool_coverage_pallas_bwd(block_n, block_v, interpret, residuals, cotangents):
+  logits, features, pooled, lse = residuals
+  g, h = (x.astype(jnp.float32) for x in cotangents)
+  s = _pallas_coverage_rows(logits, lse, h, block_n, block_v, interpret)
+  delta = jnp.sum(g * pooled, axis=-1) - s  # (B, N): sum_v w[n, v] dL/dw[n, v]
+  return tuple(_pallas_backward(logits, features, g, lse, delta, block_n, block_v, interpret, h=h))
+
+
+_softmax_pool_coverage_pallas.defvjp(_softmax_pool_coverage_pallas_fwd, _softmax_pool_coverage_pallas_bwd)
+
+
 def softmax_pool(logits, features, *, impl="pallas", block_n=None, block_v=512, interpret=None):
   """pooled (B, N, C) float32 = sum_v softmax_v(logits)[b, n, v] * features[b, v, :].
 
@@ -206,3 +370,31 @@ def softmax_pool(logits, features, *, impl="pallas", block_n=None, block_v=512, 
   if interpret is None:
     interpret = jax.default_backend() == "cpu"
   return _softmax_pool_pallas(logits, features, int(block_n), int(block_v), bool(interpret))
+
+
+def softmax_pool_coverage(logits, features, *, impl="pallas", block_n=None, block_v=None, interpret=None):
+  """(pooled (B, N, C), log_not_picked (B, V)), both float32, from logits (B, N, V).
+
+  pooled = ``softmax_pool(logits, features)``; log_not_picked = ``log_not_picked(softmax_v(logits))``,
+  what the auxiliary BCE needs (module docstring). With ``impl="pallas"`` no (B, N, V) float32 weights
+  exist in either pass.
+
+  Args:
+    logits: (B, N, V), float32 or bfloat16; d_logits comes back in the same dtype.
+    features: (B, V, C).
+    impl: "pallas" or "xla" (``softmax_pool_coverage_reference``).
+    block_n, block_v: token and voxel tile sizes; must divide N and V; default ``default_blocks``.
+    interpret: run the Pallas kernels in interpret mode; default: on when the backend is CPU.
+  """
+  if impl not in ("xla", "pallas"):
+    raise ValueError(f"impl must be 'xla' or 'pallas', got {impl!r}")
+  _check_shapes(logits, features)
+  if impl == "xla":
+    return softmax_pool_coverage_reference(logits, features)
+  default_n, default_v = default_blocks(logits.shape[1], logits.shape[2])
+  block_n = default_n if block_n is None else block_n
+  block_v = default_v if block_v is None else block_v
+  _check_shapes(logits, features, block_n, block_v)
+  if interpret is None:
+    interpret = jax.default_backend() == "cpu"
+  return _softmax_pool_coverage_pallas(logits, features, int(block_n), int(block_v), bool(interpret))

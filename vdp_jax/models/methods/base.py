@@ -51,11 +51,16 @@ class Aux:
   """What an encoder reports beside its conditioning.
 
   token_weights: the spatial-token weights, (B, N, X, Y, Z) over voxels or (B, N, V, h', w')
-    over the views' feature cells; None for an encoder without learned weights. They feed the
-    auxiliary loss (VolumeDP paper, Sec. III-B) and the picture of its Fig. 4.
+    over the views' feature cells; None for an encoder without learned weights, or one whose
+    kernels never materialise them. They feed the auxiliary loss (VolumeDP paper, Sec. III-B) and
+    the picture of its Fig. 4.
+  token_log_not_picked: log(1 - p_v), (B, X, Y, Z) or (B, V, h', w'), the only function of the
+    weights the auxiliary loss reads (``tokens.aux_bce_loss``), from an encoder that streams the
+    weights instead of returning them; None otherwise.
   """
 
   token_weights: Any = None
+  token_log_not_picked: Any = None
 
 
 class Method(abc.ABC):
@@ -103,6 +108,10 @@ class Method(abc.ABC):
   @abc.abstractmethod
   def encoder(self) -> nn.Module:
     """The observation encoder: ``(obs, state) -> (conditioning, Aux)``."""
+
+  def weights_encoder(self) -> nn.Module:
+    """An encoder with the same parameters whose Aux carries ``token_weights`` (for pictures)."""
+    return self.encoder()
 
   @abc.abstractmethod
   def head(self) -> nn.Module:

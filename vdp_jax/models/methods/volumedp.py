@@ -124,6 +124,7 @@ class LearnedTokens:
   (conv_rank 2, Table IV b). Returns (B, N, D) tokens and their weights."""
 
   conv_rank: int = 3
+  pooling: str = "xla"
   has_token_weights = True
 
   def __call__(self, config, dtype, representation, obs):
@@ -137,10 +138,14 @@ class LearnedTokens:
       kernel=c.get("kernel", 3),
       logit_kernel=c.get("logit_kernel", 3),
       conv_rank=self.conv_rank,
+      pooling=self.pooling,
+      coverage=c.aux_weight != 0,
       dtype=dtype,
       name="token_learner",
     )
-    return learner(representation, obs[schema.LANGUAGE_EMBEDDING])  # (B,N,D), (B,N,X,Y,Z)|(B,N,V,h',w')
+    tokens, weights, log_not_picked = learner(representation, obs[schema.LANGUAGE_EMBEDDING])
+    # (B, N, D); weights (B, N, X, Y, Z) | (B, N, V, h', w') or log(1 - p) (B, X, Y, Z) | (B, V, h', w')
+    return tokens, Aux(token_weights=weights, token_log_not_picked=log_not_picked)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,7 +169,7 @@ class SelectedVoxels:
       name="token_selector",
     )
     counts = depth_counts(config, obs) if self.mode == "depth" else None
-    return selector(representation, counts), None  # (B, M, D)
+    return selector(representation, counts), Aux()  # (B, M, D)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,17 +182,18 @@ class ConvSummary:
     del obs
     return tokens_lib.ConvVolumeToken(out_dim=config.decoder.width, dtype=dtype, name="volume_conv")(
       representation
-    ), None
+    ), Aux()
 
 
-def token_source(ablation: Ablation):
-  """The token source the validated ablation names (module docstring)."""
+def token_source(ablation: Ablation, pooling: str = "xla"):
+  """The token source the validated ablation names (module docstring); ``pooling`` is the learned
+  sources' ``tokens.pooling`` implementation."""
   if ablation.representation == "image":
-    return LearnedTokens(conv_rank=2)
+    return LearnedTokens(conv_rank=2, pooling=pooling)
   if ablation.conditioning == "conv":
     return ConvSummary()
   if ablation.token_selection == "learned":
-    return LearnedTokens(conv_rank=3)
+    return LearnedTokens(conv_rank=3, pooling=pooling)
   return SelectedVoxels(ablation.token_selection, ablation.coarse_grid, ablation.random_seed)
 
 
@@ -260,7 +266,7 @@ class VolumeDPEncoder(nn.Module):
         obs[schema.EXTRINSICS].reshape(b, views, 4, 4),
         image_hw=(h, w),
       )  # F3d (B, X, Y, Z, C)
-    spatial, weights = self.source(c, dtype, representation, obs)  # (B, M, D), weights or None
+    spatial, aux = self.source(c, dtype, representation, obs)  # (B, M, D), Aux
     # One text token and one proprio token join the M spatial tokens (Sec. IV-A: 202 tokens).
     text = nn.Dense(c.decoder.width, dtype=dtype, name="text_token")(obs[schema.LANGUAGE_EMBEDDING])
     # parent=None: the layers belong to the Sequential (layers_0, layers_2), not to this module.
@@ -270,7 +276,7 @@ class VolumeDPEncoder(nn.Module):
     if self.single_token:
       # Table IV g, h: (M + 2) * D * D weights (53M at paper size for "concat", 0.8M for "conv").
       tokens = nn.Dense(c.decoder.width, dtype=dtype, name="single_token")(tokens.reshape(b, 1, -1))
-    return tokens, Aux(token_weights=weights)
+    return tokens, aux
 
 
 @register_method
@@ -284,7 +290,12 @@ class VolumeDP(Method):
     super().__init__(config)
     geometry.check_bounds(np.asarray(config.volume.bounds, np.float64))
     self.ablation = check_ablation(config)
-    self.source = token_source(self.ablation)
+    self.pooling = config.tokens.get("pooling", "xla")  # configs saved before the switch: XLA
+    if self.pooling not in tokens_lib.POOLING_IMPLS:
+      raise ValueError(
+        f"config.tokens.pooling: unknown value {self.pooling!r}; expected one of {tokens_lib.POOLING_IMPLS}"
+      )
+    self.source = token_source(self.ablation, self.pooling)
     # Voxel centres are a numpy constant of the config: folded into every compiled program, never
     # an array committed to one device (which a sharded train step would have to copy).
     self.voxel_centers = geometry.voxel_centers(
@@ -308,6 +319,11 @@ class VolumeDP(Method):
   def encoder(self) -> nn.Module:
     return VolumeDPEncoder(self.config, self.source, single_token=self.ablation.conditioning != "multi_token")
 
+  def weights_encoder(self) -> nn.Module:
+    # The XLA pooling returns the weights; parameters do not depend on the pooling implementation.
+    source = token_source(self.ablation, "xla")
+    return VolumeDPEncoder(self.config, source, single_token=self.ablation.conditioning != "multi_token")
+
   def head(self) -> nn.Module:
     return dit_head(self.config)
 
@@ -320,9 +336,9 @@ class VolumeDP(Method):
     representation the weights are (B, N, V, h', w') and the mask is projected into the views.
     """
     c = self.config
-    if aux.token_weights is None or c.tokens.aux_weight == 0:
+    if (aux.token_weights is None and aux.token_log_not_picked is None) or c.tokens.aux_weight == 0:
       return None, {}
-    weights = aux.token_weights
+    weights, log_not_picked = aux.token_weights, aux.token_log_not_picked
     state = batch[schema.STATE][:, -1]
     eef = state[:, :3].astype(jnp.float32)
     points, valid = batch.get(schema.AUX_POINTS), batch.get(schema.AUX_POINTS_VALID)
@@ -331,7 +347,7 @@ class VolumeDP(Method):
       points, valid = tokens_lib.with_tool_point(state, tool_offset, points, valid)
     if self.ablation.representation == "image":
       b, t, n, h, w = batch[schema.IMAGES].shape[:5]
-      feature_hw = tuple(weights.shape[-2:])
+      feature_hw = tuple((weights if weights is not None else log_not_picked).shape[-2:])
       intrinsics = geometry.resize_intrinsics(
         jnp.asarray(batch[schema.INTRINSICS], jnp.float32).reshape(b, t * n, 3, 3), (h, w), feature_hw
       )
@@ -341,7 +357,10 @@ class VolumeDP(Method):
       )  # (B, V, h', w')
     else:
       mask = tokens_lib.proprio_mask(self.voxel_centers, eef, points, valid, radius=c.tokens.aux_radius)  # (B, X, Y, Z)
-    aux = tokens_lib.aux_bce_loss(weights.astype(jnp.float32), mask)
+    if weights is not None:
+      aux = tokens_lib.aux_bce_loss(weights.astype(jnp.float32), mask)
+    else:
+      aux = tokens_lib.aux_bce_from_log_not_picked(log_not_picked, mask)
     return c.tokens.aux_weight * aux, {"aux_loss": aux, "aux_mask_fraction": mask.mean()}
 
 

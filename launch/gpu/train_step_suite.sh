@@ -1,12 +1,17 @@
 #!/usr/bin/env bash
-# The GPU train-step, sampling and latency figures, baseline beside every change (one H100 or
-# H200; two parts of under 10 minutes each):
-# bf16 batch-64 train step of the paper configuration with the gather sampler (baseline), the
-# fused sampler (+ a profile whose compiled HLO bench/hlo_traffic.py splits into bytes per kernel),
-# the fused sampler + a 1^3 logit head; deformable attention at the attention level against four
-# separate gathers; action-chunk latency at batch 1.
+# The GPU kernel, train-step and latency figures, baseline beside every change (one H100 or H200;
+# parts of under 10 minutes each, one device call per part):
 #
-#   OUT=runs/gpu_suite PART=train bash launch/gpu/train_step_suite.sh   # then PART=rest
+#   OUT=runs/gpu_suite PART=ops   bash launch/gpu/train_step_suite.sh
+#   OUT=runs/gpu_suite PART=train bash launch/gpu/train_step_suite.sh
+#
+# ops:   the token learner's pooling + aux coverage, XLA against the Pallas kernels
+#        (bench/token_pooling.py); deformable attention at the attention level with every sampler,
+#        the Pallas one included (bench/sampling.py); batch-1 action-chunk latency, DDIM-10 and
+#        DDPM-100 (bench/inference.py).
+# train: bf16 batch-64 paper train step: the gather sampler with XLA pooling (the baseline), then
+#        the Pallas sampler with the Pallas pooling (the combination); with EXTRA=1 also each kernel
+#        alone and the fused XLA sampler, and the batch-256 chunk throughput.
 #
 # Each step has its own time limit and writes its JSON as soon as it ends, so a run cut short
 # keeps what finished; everything printed goes to $OUT/log.txt. Needs ml-collections beside jax.
@@ -21,17 +26,23 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv >> "$L" 2>&1
 $PY -c "import jax; print(jax.__version__, jax.devices())" >> "$L" 2>&1
 TS="$PY bench/train_step.py --size=paper --batch=64 --dtype=bfloat16 --iters=5"
 run() { local t=$1; shift; echo "=== $(date +%T) $*" >> "$L"; timeout "$t" "$@" >> "$L" 2>&1; echo "rc=$? $(date +%T)" >> "$L"; }
-# Two parts, each under one device call's 10 minutes: a paper-size train step compiles for longer
-# than a minute on one GPU, so each gets 270 s.
-PART=${PART:-train}
-if [ "$PART" = train ]; then
-  run 270 $TS --out="$OUT/ts_gather.json"
-  run 270 $TS --set volume.sampler=fused --out="$OUT/ts_fused.json" --profile_dir=/tmp/vdp_prof
-  run 40 $PY bench/hlo_traffic.py /tmp/vdp_prof/paper_b64_bfloat16/hlo.txt --out="$OUT/hlo_fused.json"
+PART=${PART:-ops}
+if [ "$PART" = ops ]; then
+  run 120 $PY bench/token_pooling.py --size=paper --out="$OUT/token_pooling.json"
+  run 150 $PY bench/sampling.py --sizes=paper --dtype=float32 --levels=attention \
+    --formulations=current,fused,pallas --out="$OUT/sampling.json"
+  run 270 $PY bench/inference.py --size=paper --dtype=bfloat16 --batch=1 --samplers=ddim:10,ddpm:100 \
+    --out="$OUT/inference_b1.json"
 else
-  run 270 $TS --set volume.sampler=fused --set tokens.logit_kernel=1 --out="$OUT/ts_fused_lk1.json"
-  run 80 $PY bench/sampling.py --sizes=paper --dtype=float32 --levels=attention \
-    --formulations=current,fused,four_gathers --out="$OUT/sampling.json"
-  run 200 $PY bench/inference.py --size=paper --dtype=bfloat16 --batch=1 --out="$OUT/inference_b1.json"
+  # A paper-size train step compiles for minutes on one GPU, so each gets 270 s.
+  run 270 $TS --out="$OUT/ts_gather.json"
+  run 270 $TS --set volume.sampler=pallas --set tokens.pooling=pallas --out="$OUT/ts_pallas_both.json"
+  if [ "${EXTRA:-0}" = 1 ]; then
+    run 270 $TS --set volume.sampler=fused --out="$OUT/ts_fused.json"
+    run 270 $TS --set tokens.pooling=pallas --out="$OUT/ts_pallas_pooling.json"
+    run 270 $TS --set volume.sampler=pallas --out="$OUT/ts_pallas_sampler.json"
+    run 270 $PY bench/inference.py --size=paper --dtype=bfloat16 --batch=256 --iters=3 \
+      --samplers=ddim:10 --out="$OUT/inference_b256.json"
+  fi
 fi
 echo "=== end $(date +%T)" >> "$L"

@@ -139,7 +139,7 @@ def test_pallas_matches_reference_jitted():
   "logits_shape, features_shape, block_n, block_v, match",
   [
     ((2, 5, 96), (2, 96, 8), None, 40, r"block_v \(40\).*V \(96\)"),
-    ((2, 6, 96), (2, 96, 8), 4, 32, r"block_n \(4\).*N \(6\)"),
+    ((2, 6, 96), (2, 96, 8), 0, 32, r"block_n \(0\) must be positive"),
     ((2, 5, 96), (2, 64, 8), None, 32, r"features.*\(2, 96, C\).*\(2, 64, 8\)"),
     ((2, 5, 96), (3, 96, 8), None, 32, r"features.*\(3, 96, 8\)"),
     ((5, 96), (2, 96, 8), None, 32, r"logits.*\(B, N, V\).*\(5, 96\)"),
@@ -249,9 +249,9 @@ def test_coverage_saturated_token_matches_reference():
 
 
 def test_default_blocks_are_powers_of_two_that_divide():
-  assert default_blocks(200, 64000) == (8, 512)
-  assert default_blocks(8, 512) == (8, 512)
-  assert default_blocks(5, 96) == (1, 32)
+  assert default_blocks(200, 64000) == (16, 512)
+  assert default_blocks(8, 512) == (16, 512)
+  assert default_blocks(5, 96) == (16, 32)
   with pytest.raises(ValueError, match=r"block_v \(24\).*V \(64\)"):
     softmax_pool_coverage(jnp.zeros((1, 2, 64)), jnp.zeros((1, 64, 3)), block_v=24)
 
@@ -314,3 +314,25 @@ def test_token_pooling_bench_small(tmp_path):
   # fwd+bwd moves the logits three times at least; the floor says so.
   pool = {r["mode"]: r["floor_bytes"] for r in result["rows"] if r["op"] == "pool" and r["impl"] == "xla"}
   assert pool["fwd+bwd"] > 2 * pool["fwd"]
+
+
+# jax 0.12 deprecates the Pallas Triton backend (it still lowers); the GPU machines run jax 0.11.
+@pytest.mark.filterwarnings("ignore:The Pallas Triton backend is deprecated")
+@pytest.mark.parametrize("op", ["pool", "coverage"])
+def test_kernels_lower_to_triton_for_an_h100(op):
+  """Forward and backward lower through Pallas's Triton backend for an (abstract) H100: the
+  power-of-two tiles and dot sizes the backend checks hold at the paper's N = 200 (padded to 208)."""
+  h100 = jax.sharding.AbstractDevice(device_kind="NVIDIA H100 80GB HBM3", num_cores=132, platform="gpu")
+  mesh = jax.sharding.AbstractMesh((1,), ("x",), abstract_device=h100)
+  logits = jax.ShapeDtypeStruct((2, 200, 4096), jnp.bfloat16)
+  features = jax.ShapeDtypeStruct((2, 4096, 32), jnp.float32)
+  if op == "pool":
+    fn = lambda l, f: (softmax_pool(l, f, interpret=False),)
+  else:
+    fn = lambda l, f: softmax_pool_coverage(l, f, interpret=False)
+  loss = lambda l, f: sum(jnp.sum(out) for out in fn(l, f))
+  with jax.sharding.use_abstract_mesh(mesh):
+    program = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    text = program.trace(logits, features).lower(lowering_platforms=("cuda",)).as_text()
+  # Every kernel is one Triton custom call: pooling fwd + bwd; coverage adds its fwd and row kernels.
+  assert text.count("custom_call @__gpu$xla.gpu.triton") == (2 if op == "pool" else 4)

@@ -198,8 +198,7 @@ class SpatialTokenLearner(nn.Module):
       pooled, log_not = token_pooling.softmax_pool_coverage(logits, voxel_features)  # (B, N, C), (B, V)
       log_not = log_not.reshape((b,) + spatial)
     else:
-      pooled = token_pooling.softmax_pool(logits, voxel_features, block_v=token_pooling.default_blocks(
-        self.num_tokens, num_voxels)[1])  # (B, N, C)
+      pooled = token_pooling.softmax_pool(logits, voxel_features)  # (B, N, C)
     self.sow("intermediates", "pooled_tokens", pooled)
     tokens = project_tokens(pooled, self.out_dim, self.dtype, self.param_dtype)
     return tokens, weights, log_not

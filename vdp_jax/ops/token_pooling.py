@@ -44,11 +44,17 @@ h-term. The logits are read twice forward and twice backward and d_logits writte
 (B, N, V) in the logits' dtype (8.2 GB in bf16 at paper size) against the XLA path's float32 weights
 written and re-read in both passes (BENCHMARKS.md, "Where the train step's bytes go").
 
-Verified: every kernel against float64 numpy and ``check_grads`` in interpret mode on CPU
-(tests/test_token_pooling.py). Not verified: the kernels compiled for a GPU. The Triton backend needs
-power-of-two tiles: the loops use ``block_n`` x ``block_v`` tiles (``default_blocks`` picks powers of
-two dividing N and V: 8 x 512 at N = 200, V = 64,000), but the BlockSpecs span all N (200) or all V
-in one block, which Triton may refuse; ``tokens.pooling = "xla"`` is the fallback.
+Tiles. The Triton backend needs power-of-two tiles and dot dimensions >= 16, so every program works
+on ``block_n`` = 16 tokens x ``block_v`` voxels (512 at V = 64,000), and N is padded with zero logits
+up to a multiple of 16 (208 at N = 200; the padding rows are sliced off, and left out of the
+coverage sum). The forward pooling kernel reads each sample's features once per token tile (13 times
+at paper size); consecutive programs share the sample, so most of those reads can come from L2.
+
+Verified: every kernel against float64 numpy and ``check_grads`` in interpret mode on CPU, and that
+every kernel, forward and backward, lowers to Triton IR for an H100 (an abstract device; no GPU
+needed) (tests/test_token_pooling.py). Not verified: Triton's compilation to PTX and any GPU run
+(no timing, no GPU numerics); ``tokens.pooling = "xla"`` is the fallback. jax 0.12 marks the Pallas
+Triton backend deprecated (it still lowers, with a warning).
 """
 
 import functools
@@ -111,13 +117,23 @@ def _largest_power_of_two_divisor(n, cap):
   return block
 
 
-def default_blocks(num_tokens, num_voxels):
-  """(block_n, block_v): the largest powers of two up to 8 and 512 dividing N and V.
+# Token tile: the Triton backend needs power-of-two tiles, and its matrix units need every dot
+# dimension >= 16; N is padded up to a multiple of it (200 -> 208 at paper size, 4% more logits).
+TOKEN_TILE = 16
 
-  Powers of two because the Triton backend tiles only in powers of two; 8 x 512 float32 tiles
-  (16 KB) leave room for the features tile and the accumulators in one program's registers.
-  """
-  return _largest_power_of_two_divisor(num_tokens, 8), _largest_power_of_two_divisor(num_voxels, 512)
+
+def default_blocks(num_tokens, num_voxels):
+  """(block_n, block_v): ``TOKEN_TILE`` tokens (N is padded up to a multiple) and the largest power
+  of two up to 512 dividing V (512 at V = 64,000; a 16 x 512 float32 tile is 32 KB)."""
+  del num_tokens
+  return TOKEN_TILE, _largest_power_of_two_divisor(num_voxels, 512)
+
+
+def _pad_tokens(logits, block_n):
+  """Logits padded with zero rows to a multiple of block_n tokens (sliced off by the callers)."""
+  n = logits.shape[1]
+  pad = -n % block_n
+  return logits if pad == 0 else jnp.pad(logits, ((0, 0), (0, pad), (0, 0)))
 
 
 def _check_shapes(logits, features, block_n=None, block_v=None):
@@ -133,10 +149,8 @@ def _check_shapes(logits, features, block_n=None, block_v=None):
     )
   if block_n is None:
     return
-  if block_n <= 0 or n % block_n:
-    raise ValueError(
-      f"block_n ({block_n}) must be positive and divide N ({n}) of logits {tuple(logits.shape)}"
-    )
+  if block_n <= 0:
+    raise ValueError(f"block_n ({block_n}) must be positive (N = {n} is padded up to a multiple)")
   if block_v <= 0 or v % block_v:
     raise ValueError(
       f"block_v ({block_v}) must be positive and divide V ({v}) of logits {tuple(logits.shape)}"
@@ -200,14 +214,17 @@ def _bwd_kernel(logits_ref, feat_ref, g_ref, lse_ref, delta_ref, *refs, block_n,
   dfeat_ref[...] = dfeat.astype(dfeat_ref.dtype)
 
 
-def _coverage_kernel(logits_ref, lse_ref, out_ref, *, block_n):
-  # Refs: logits (N, block_v), lse (N,), log_not_picked (block_v,): one V block, all tokens.
+def _coverage_kernel(logits_ref, lse_ref, out_ref, *, block_n, num_tokens):
+  # Refs: logits (N_pad, block_v), lse (N_pad,), log_not_picked (block_v,): one V block, all tokens;
+  # the padding rows (index >= num_tokens) are left out of the sum.
   num_n_blocks = logits_ref.shape[0] // block_n
 
   def body(j, acc):
-    rows = pl.ds(pl.multiple_of(j * block_n, block_n), block_n)
+    start = pl.multiple_of(j * block_n, block_n)
+    rows = pl.ds(start, block_n)
     w = jnp.exp(logits_ref[rows, :].astype(jnp.float32) - lse_ref[rows][:, None])
-    return acc + jnp.sum(jnp.log1p(-jnp.minimum(w, 1.0 - W_MAX_GAP)), axis=0)
+    real = (start + jax.lax.broadcasted_iota(jnp.int32, (block_n, 1), 0)) < num_tokens
+    return acc + jnp.sum(jnp.where(real, jnp.log1p(-jnp.minimum(w, 1.0 - W_MAX_GAP)), 0.0), axis=0)
 
   out_ref[...] = jax.lax.fori_loop(0, num_n_blocks, body, jnp.zeros(out_ref.shape, jnp.float32))
 
@@ -274,10 +291,10 @@ def _pallas_backward(logits, features, g, lse, delta, block_n, block_v, interpre
   )(*inputs)
 
 
-def _pallas_coverage(logits, lse, block_n, block_v, interpret):
+def _pallas_coverage(logits, lse, block_n, block_v, interpret, num_tokens):
   b, n, v = logits.shape
   return pl.pallas_call(
-    functools.partial(_coverage_kernel, block_n=block_n),
+    functools.partial(_coverage_kernel, block_n=block_n, num_tokens=num_tokens),
     grid=(b, v // block_v),
     in_specs=[
       pl.BlockSpec((None, n, block_v), lambda i, k: (i, 0, k)),
@@ -326,19 +343,20 @@ def _softmax_pool_pallas_bwd(block_n, block_v, interpret, residuals, g):
 _softmax_pool_pallas.defvjp(_softmax_pool_pallas_fwd, _softmax_pool_pallas_bwd)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _softmax_pool_coverage_pallas(logits, features, block_n, block_v, interpret):
-  return _softmax_pool_coverage_pallas_fwd(logits, features, block_n, block_v, interpret)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
+def _softmax_pool_coverage_pallas(logits, features, block_n, block_v, interpret, num_tokens):
+  return _softmax_pool_coverage_pallas_fwd(logits, features, block_n, block_v, interpret, num_tokens)[0]
 
 
-def _softmax_pool_coverage_pallas_fwd(logits, features, block_n, block_v, interpret):
-  # All tokens in one program of the pooling kernel: the features are read once per sample.
-  pooled, lse = _pallas_forward(logits, features, logits.shape[1], block_v, interpret)
-  coverage = _pallas_coverage(logits, lse, block_n, block_v, interpret)
+def _softmax_pool_coverage_pallas_fwd(logits, features, block_n, block_v, interpret, num_tokens):
+  # Logits padded to N_pad tokens; the padding rows' pooled values and gradients are sliced off by
+  # the caller, so only the coverage sum has to leave them out.
+  pooled, lse = _pallas_forward(logits, features, block_n, block_v, interpret)
+  coverage = _pallas_coverage(logits, lse, block_n, block_v, interpret, num_tokens)
   return (pooled, coverage), (logits, features, pooled, lse)
 
 
-def _softmax_pool_coverage_pallas_bwd(block_n, block_v, interpret, residuals, cotangents):
+def _softmax_pool_coverage_pallas_bwd(block_n, block_v, interpret, num_tokens, residuals, cotangents):
   logits, features, pooled, lse = residuals
   g, h = (x.astype(jnp.float32) for x in cotangents)
   s = _pallas_coverage_rows(logits, lse, h, block_n, block_v, interpret)
@@ -349,15 +367,23 @@ def _softmax_pool_coverage_pallas_bwd(block_n, block_v, interpret, residuals, co
 _softmax_pool_coverage_pallas.defvjp(_softmax_pool_coverage_pallas_fwd, _softmax_pool_coverage_pallas_bwd)
 
 
-def softmax_pool(logits, features, *, impl="pallas", block_n=None, block_v=512, interpret=None):
+def _pallas_blocks(logits, features, block_n, block_v):
+  default_n, default_v = default_blocks(logits.shape[1], logits.shape[2])
+  block_n = default_n if block_n is None else int(block_n)
+  block_v = default_v if block_v is None else int(block_v)
+  _check_shapes(logits, features, block_n, block_v)
+  return block_n, block_v
+
+
+def softmax_pool(logits, features, *, impl="pallas", block_n=None, block_v=None, interpret=None):
   """pooled (B, N, C) float32 = sum_v softmax_v(logits)[b, n, v] * features[b, v, :].
 
   Args:
     logits: (B, N, V), float32 or bfloat16; the softmax runs in float32 either way.
     features: (B, V, C).
     impl: "pallas" (streamed online softmax, custom VJP) or "xla" (``softmax_pool_reference``).
-    block_n: tokens per program (default: all N); must divide N.
-    block_v: voxels per step of the streamed loop; must divide V (512 divides the paper's 64,000).
+    block_n: tokens per program (default ``TOKEN_TILE``); N is padded up to a multiple of it.
+    block_v: voxels per step of the streamed loops; must divide V (default ``default_blocks``).
     interpret: run the Pallas kernels in interpret mode; default: on when the backend is CPU.
   """
   if impl not in ("xla", "pallas"):
@@ -365,11 +391,12 @@ def softmax_pool(logits, features, *, impl="pallas", block_n=None, block_v=512, 
   _check_shapes(logits, features)
   if impl == "xla":
     return softmax_pool_reference(logits, features)
-  block_n = logits.shape[1] if block_n is None else block_n
-  _check_shapes(logits, features, block_n, block_v)
+  block_n, block_v = _pallas_blocks(logits, features, block_n, block_v)
   if interpret is None:
     interpret = jax.default_backend() == "cpu"
-  return _softmax_pool_pallas(logits, features, int(block_n), int(block_v), bool(interpret))
+  n = logits.shape[1]
+  pooled = _softmax_pool_pallas(_pad_tokens(logits, block_n), features, block_n, block_v, bool(interpret))
+  return pooled[:, :n]
 
 
 def softmax_pool_coverage(logits, features, *, impl="pallas", block_n=None, block_v=None, interpret=None):
@@ -383,7 +410,7 @@ def softmax_pool_coverage(logits, features, *, impl="pallas", block_n=None, bloc
     logits: (B, N, V), float32 or bfloat16; d_logits comes back in the same dtype.
     features: (B, V, C).
     impl: "pallas" or "xla" (``softmax_pool_coverage_reference``).
-    block_n, block_v: token and voxel tile sizes; must divide N and V; default ``default_blocks``.
+    block_n, block_v: as for ``softmax_pool``.
     interpret: run the Pallas kernels in interpret mode; default: on when the backend is CPU.
   """
   if impl not in ("xla", "pallas"):
@@ -391,10 +418,11 @@ def softmax_pool_coverage(logits, features, *, impl="pallas", block_n=None, bloc
   _check_shapes(logits, features)
   if impl == "xla":
     return softmax_pool_coverage_reference(logits, features)
-  default_n, default_v = default_blocks(logits.shape[1], logits.shape[2])
-  block_n = default_n if block_n is None else block_n
-  block_v = default_v if block_v is None else block_v
-  _check_shapes(logits, features, block_n, block_v)
+  block_n, block_v = _pallas_blocks(logits, features, block_n, block_v)
   if interpret is None:
     interpret = jax.default_backend() == "cpu"
-  return _softmax_pool_coverage_pallas(logits, features, int(block_n), int(block_v), bool(interpret))
+  n = logits.shape[1]
+  pooled, coverage = _softmax_pool_coverage_pallas(
+    _pad_tokens(logits, block_n), features, block_n, block_v, bool(interpret), n
+  )
+  return pooled[:, :n], coverage

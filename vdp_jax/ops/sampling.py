@@ -438,6 +438,39 @@ def _fused_bwd(residuals, grad_out):
 _fused_custom_vjp.defvjp(_fused_fwd, _fused_bwd)
 
 
+def check_deformable_inputs(name, maps, reference_uv, offsets, attention_weights, view_weights):
+  """Shape checks of the deformable sampling ops (``deformable_sample_fused`` and its Pallas twin).
+
+  Returns the five inputs as arrays of the compute dtype, ``promote_types(maps.dtype, float32)``;
+  raises ValueError naming ``name``, the argument and the expected shape otherwise.
+  """
+  maps, reference_uv, offsets = jnp.asarray(maps), jnp.asarray(reference_uv), jnp.asarray(offsets)
+  attention_weights, view_weights = jnp.asarray(attention_weights), jnp.asarray(view_weights)
+  _check_features(maps, 6, name, "(B, V, heads, H, W, Ch)")
+  b, v, heads, height, width, channels = maps.shape
+  n = reference_uv.shape[2] if reference_uv.ndim == 4 else -1
+  p = offsets.shape[3] if offsets.ndim == 5 else -1
+  expected = {
+    "reference_uv": (reference_uv, (b, v, n, 2)),
+    "offsets": (offsets, (b, n, heads, p, 2)),
+    "attention_weights": (attention_weights, (b, n, heads, p)),
+    "view_weights": (view_weights, (b, v, n)),
+  }
+  for arg, (array, shape) in expected.items():
+    if tuple(array.shape) != shape:
+      raise ValueError(
+        f"{name}: {arg} must have shape {shape} (from maps {tuple(maps.shape)}, "
+        f"reference_uv {tuple(reference_uv.shape)}, offsets {tuple(offsets.shape)}); got {tuple(array.shape)}"
+      )
+  if b * v * heads * (height + 1) * (width + 1) >= 2**31:
+    raise ValueError(
+      f"{name}: B * V * heads * (H + 1) * (W + 1) must be < 2**31 for int32 "
+      f"indices; got maps shape {maps.shape}"
+    )
+  dtype = jnp.promote_types(maps.dtype, jnp.float32)
+  return tuple(x.astype(dtype) for x in (maps, reference_uv, offsets, attention_weights, view_weights))
+
+
 def deformable_sample_fused(
   maps: jax.Array,
   reference_uv: jax.Array,
@@ -467,34 +500,7 @@ def deformable_sample_fused(
   Returns:
     (B, N, heads, Ch) float32 (or wider).
   """
-  maps, reference_uv, offsets = jnp.asarray(maps), jnp.asarray(reference_uv), jnp.asarray(offsets)
-  attention_weights, view_weights = jnp.asarray(attention_weights), jnp.asarray(view_weights)
-  _check_features(maps, 6, "deformable_sample_fused", "(B, V, heads, H, W, Ch)")
-  b, v, heads, height, width, channels = maps.shape
-  n = reference_uv.shape[2] if reference_uv.ndim == 4 else -1
-  p = offsets.shape[3] if offsets.ndim == 5 else -1
-  expected = {
-    "reference_uv": (reference_uv, (b, v, n, 2)),
-    "offsets": (offsets, (b, n, heads, p, 2)),
-    "attention_weights": (attention_weights, (b, n, heads, p)),
-    "view_weights": (view_weights, (b, v, n)),
-  }
-  for name, (array, shape) in expected.items():
-    if tuple(array.shape) != shape:
-      raise ValueError(
-        f"deformable_sample_fused: {name} must have shape {shape} (from maps {tuple(maps.shape)}, "
-        f"reference_uv {tuple(reference_uv.shape)}, offsets {tuple(offsets.shape)}); got {tuple(array.shape)}"
-      )
-  if b * v * heads * (height + 1) * (width + 1) >= 2**31:
-    raise ValueError(
-      f"deformable_sample_fused: B * V * heads * (H + 1) * (W + 1) must be < 2**31 for int32 "
-      f"indices; got maps shape {maps.shape}"
-    )
-  dtype = jnp.promote_types(maps.dtype, jnp.float32)
-  return _fused_custom_vjp(
-    maps.astype(dtype),
-    reference_uv.astype(dtype),
-    offsets.astype(dtype),
-    attention_weights.astype(dtype),
-    view_weights.astype(dtype),
+  maps, reference_uv, offsets, attention_weights, view_weights = check_deformable_inputs(
+    "deformable_sample_fused", maps, reference_uv, offsets, attention_weights, view_weights
   )
+  return _fused_custom_vjp(maps, reference_uv, offsets, attention_weights, view_weights)

@@ -108,14 +108,21 @@ def test_validate_config_names_the_field(tmp_path):
     (("checkpoint", "best_mode"), "lowest", "config.checkpoint.best_mode"),
     (("data", "augment"), "flip", "config.data.augment"),
     (("model", "volume"), None, "config.model.volume.bounds"),
+    (
+      ("model", "sampler"),
+      "triton",
+      "config.model.volume.sampler: must be one of 'gather', 'stacked', 'fused', 'pallas', got 'triton'",
+    ),
   ]
   for (group, field), value, name in cases:
     bad = _get("mjx", "poke_cube,runlocal")
     with bad.unlocked():
       bad.data.paths = (str(tmp_path),)
       bad.data.check_bounds = False
-      if group == "model":
+      if (group, field) == ("model", "volume"):
         bad.model.volume.bounds = ((0.0, 0.0, 0.0), (1.0, 1.0, -1.0))
+      elif group == "model":
+        bad.model.volume[field] = value
       else:
         bad[group][field] = value
     with pytest.raises(ValueError, match=name.replace(".", r"\.")):

@@ -210,7 +210,8 @@ def as_jax(value, ref, valid, offsets, weights):
 
 
 @pytest.mark.parametrize(
-  "batch_chunk,sampler", [(None, "gather"), (2, "gather"), (2, "stacked"), (None, "fused"), (2, "fused")]
+  "batch_chunk,sampler",
+  [(None, "gather"), (2, "gather"), (2, "stacked"), (None, "fused"), (2, "fused"), (2, "pallas")],
 )
 def test_attention_matches_numpy_bruteforce(batch_chunk, sampler):
   """The pure function with random offsets/weights, several heads and points, partial
@@ -263,13 +264,13 @@ def test_batch_chunked_attention_gradient_matches_unchunked():
 
     return jax.jit(jax.grad(f, argnums=(0, 1, 2)))(value, offsets, weights)
 
-  for sampler, chunk in (("stacked", None), ("fused", None), ("fused", 2)):
+  for sampler, chunk in (("stacked", None), ("fused", None), ("fused", 2), ("pallas", None)):
     for g, g_other in zip(loss(None)(value, offsets, weights), sampler_grads(sampler, chunk)):
       np.testing.assert_allclose(np.asarray(g_other), np.asarray(g), rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match="batch_chunk must be a positive integer"):
     volume.multiview_deformable_attention(value, ref, valid, offsets, weights, batch_chunk=0)
   with pytest.raises(ValueError, match="sampler: expected one of"):
-    volume.multiview_deformable_attention(value, ref, valid, offsets, weights, sampler="pallas")
+    volume.multiview_deformable_attention(value, ref, valid, offsets, weights, sampler="triton")
 
 
 @pytest.mark.parametrize("heads,points", [(1, 1), (2, 2)])
@@ -371,6 +372,33 @@ def test_gradient_wrt_features_finite_and_nonzero_two_layers_remat():
     ).max()
     > 0
   )
+
+
+def test_pallas_sampler_encoder_matches_fused():
+  """The whole encoder (random parameters, partial and blind views) with volume.sampler="pallas"
+  (Pallas kernels, interpret mode on CPU) against "fused": same output and parameter and feature
+  gradients."""
+  K, E = camera_batch(MAIN_CAMERAS)
+  features = random_features(9, BATCH, 2)
+  target = np.random.default_rng(10).normal(size=(BATCH,) + GRID + (CHANNELS,))
+  params = None
+  results = {}
+  for sampler in ("fused", "pallas"):
+    encoder = make_encoder(sampler=sampler)
+    params = params or random_params(encoder, features, K, E, seed=11)
+
+    def loss(p, f, encoder=encoder):
+      out = encoder.apply(p, f, K, E, image_hw=IMAGE_HW)
+      return jnp.sum(out * target), out
+
+    results[sampler] = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(params, features)
+  (_, fused_out), fused_grads = results["fused"]
+  (_, pallas_out), pallas_grads = results["pallas"]
+  np.testing.assert_allclose(np.asarray(pallas_out), np.asarray(fused_out), rtol=1e-5, atol=1e-5)
+  offsets_grad = fused_grads[0]["params"]["layer_0"]["cross_attention"]["sampling_offsets"]["kernel"]
+  assert np.abs(np.asarray(offsets_grad)).max() > 0
+  for (path, got), want in zip(jax.tree_util.tree_leaves_with_path(pallas_grads), jax.tree.leaves(fused_grads)):
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-5, err_msg=str(path))
 
 
 def test_bad_shapes_raise_with_expected_shape():

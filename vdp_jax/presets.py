@@ -46,8 +46,9 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
   c.volume.attention_batch_chunk = ml_collections.FieldReference(None, field_type=int)
   # Bilinear-sampling formulation of the deformable attention (vdp_jax/models/volume.py SAMPLERS):
   # "gather" (one gather of the 4 corner rows), "stacked" (one row of a corner-stacked table,
-  # float32 scatter-add in a custom VJP) or "fused" (sampling and the sum over views and points
-  # as one op with a custom VJP: no sample-sized tensors); same values, the speed is a bench/
+  # float32 scatter-add in a custom VJP), "fused" (sampling and the sum over views and points
+  # as one op with a custom VJP: no sample-sized tensors) or "pallas" (that op as Pallas kernels,
+  # samples kept on chip; vdp_jax/ops/deformable_pallas.py); same values, the speed is a bench/
   # question (BENCHMARKS.md).
   c.volume.sampler = "gather"
 

@@ -37,6 +37,7 @@ from vdp_jax import sharding as sharding_lib
 from vdp_jax.data import loader as loader_lib
 from vdp_jax.data import rlds, schema, transforms
 from vdp_jax.eval.training_eval import MJXEvaluator
+from vdp_jax.models import volume as volume_lib
 
 log = logging.getLogger("vdp_jax.train")
 
@@ -60,6 +61,12 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     geometry.check_bounds(np.asarray(m.volume.bounds, np.float64))
   except ValueError as err:
     need(False, "model.volume.bounds", str(err))
+  sampler = m.volume.get("sampler", "gather")
+  need(
+    sampler in volume_lib.SAMPLERS,
+    "model.volume.sampler",
+    f"must be one of {', '.join(map(repr, volume_lib.SAMPLERS))}, got {sampler!r}",
+  )
   paths = tuple(p for p in config.data.paths if p)
   need(bool(paths), "data.paths", "no RLDS dataset directories; pass --config.data.paths=\"('DIR',)\"")
   for p in paths:

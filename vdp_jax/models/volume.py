@@ -72,7 +72,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vdp_jax import geometry
-from vdp_jax.ops import sampling
+from vdp_jax.ops import deformable_pallas, sampling
 
 Dtype = Any
 
@@ -123,7 +123,7 @@ def ring_offset_init(num_heads: int, num_points: int):
 
 
 # Sampler formulations of the deformable attention (config volume.sampler).
-SAMPLERS = ("gather", "stacked", "fused")
+SAMPLERS = ("gather", "stacked", "fused", "pallas")
 
 
 def multiview_deformable_attention(
@@ -162,7 +162,9 @@ def multiview_deformable_attention(
       rows), "stacked" (``sampling.bilinear_sample_batched_stacked``: one 4 Ch-wide row of
       a corner-stacked table, float32 scatter-add in a hand-written backward) or "fused"
       (``sampling.deformable_sample_fused``: sampling and the sum over views and points as
-      one op with a hand-written backward; no sample-sized tensor is returned). Same values.
+      one op with a hand-written backward; no sample-sized tensor is returned) or "pallas"
+      (``deformable_pallas.deformable_sample_pallas``: the same op as Pallas kernels that keep
+      the samples on chip; interpret mode on CPU). Same values.
 
   Returns:
     out: (B, N, heads, Ch) view-averaged attention output (zero where no view is valid),
@@ -224,10 +226,11 @@ def _deformable_attention_core(value, reference_uv, valid, offsets, attention_we
   count = jnp.sum(valid_f, axis=1)  # (B, N)
   # The view mask and the 1/count average as one weight per (view, query).
   view_weight = valid_f / jnp.maximum(count, 1.0)[:, None, :]  # (B, V, N)
-  if sampler == "fused":
+  if sampler in ("fused", "pallas"):
     # Maps (B, V, heads, h, w, Ch) and one op for sampling + the sum over views and points.
     maps = jnp.transpose(value, (0, 1, 4, 2, 3, 5))
-    out = sampling.deformable_sample_fused(maps, reference_uv, offsets, attention_weights, view_weight)
+    op = sampling.deformable_sample_fused if sampler == "fused" else deformable_pallas.deformable_sample_pallas
+    out = op(maps, reference_uv, offsets, attention_weights, view_weight)
     return out, count > 0
   # One map per (batch, view, head): a free reshape after moving heads before (h, w).
   # The value maps are tiny next to the samples, so the transpose and the float32 cast
@@ -394,7 +397,7 @@ class DeformableCrossAttention(nn.Module):
     num_points: sampling points per head (per view).
     batch_chunk: samples per chunk of the sampling (``multiview_deformable_attention``),
       None for the whole batch at once.
-    sampler: sampler formulation, "gather" or "stacked" (``multiview_deformable_attention``).
+    sampler: sampler formulation, one of ``SAMPLERS`` (``multiview_deformable_attention``).
     dtype: compute dtype of the value/output projections (offsets/weights are float32).
     param_dtype: parameter dtype.
   """
@@ -531,7 +534,8 @@ class VolumeEncoder(nn.Module):
     attention_batch_chunk: sample the cross-attention this many batch elements at a
       time (``multiview_deformable_attention``), None for all at once. Bounds the
       largest intermediates (module docstring) by the chunk instead of the batch.
-    sampler: "gather" | "stacked" formulation of the bilinear sampling (same values).
+    sampler: formulation of the deformable sampling, one of ``SAMPLERS`` (same values;
+      ``multiview_deformable_attention``).
     dtype: compute dtype (value/output projections, FFN, norms).
     param_dtype: parameter dtype.
   """

@@ -21,6 +21,9 @@ Formulations, all with the batched signature (M, h, w, Ch), (M, ..., 2) -> (M, .
   current           sampling.bilinear_sample_batched: ONE gather of the 4 corner rows per sample
   fused             (attention level only) sampling.deformable_sample_fused: sampling and the sum
                     over views and points as one op with a custom VJP (volume.sampler="fused")
+  pallas            (attention level only) deformable_pallas.deformable_sample_pallas: the same op
+                    as Pallas kernels (Triton on a GPU, interpret mode on CPU) that keep the
+                    samples on chip (volume.sampler="pallas")
   stacked           sampling.bilinear_sample_batched_stacked: one 4 Ch-wide row of a corner-stacked
                     (M, h+1, w+1, 4 Ch) table per sample; custom VJP (float32 scatter-add of the
                     packed rows, corners gathered again for d/duv)
@@ -155,9 +158,19 @@ def fused_attention_marker(features, uv):
   raise TypeError("the fused formulation exists only at the attention level")
 
 
+def pallas_attention_marker(features, uv):
+  """Stands for ``volume.multiview_deformable_attention(sampler="pallas")``; attention level only,
+  as ``fused_attention_marker``."""
+  raise TypeError("the pallas formulation exists only at the attention level")
+
+
+# Attention-only formulations: the marker -> the volume.py sampler it stands for.
+ATTENTION_ONLY = {fused_attention_marker: "fused", pallas_attention_marker: "pallas"}
+
 FORMULATIONS = {
   "current": sampling.bilinear_sample_batched,
   "fused": fused_attention_marker,
+  "pallas": pallas_attention_marker,
   "stacked": sampling.bilinear_sample_batched_stacked,
   "stacked_autodiff": functools.partial(sampling.bilinear_sample_batched_stacked, custom_gradient=False),
   "four_gathers": four_gathers_sample,
@@ -178,8 +191,8 @@ def attention_sampler(level: str, sampler):
   if level != "attention":
     yield
     return
-  if sampler is fused_attention_marker:
-    _ATTENTION_SAMPLER = "fused"
+  if sampler in ATTENTION_ONLY:
+    _ATTENTION_SAMPLER = ATTENTION_ONLY[sampler]
     try:
       yield
     finally:
@@ -500,7 +513,7 @@ def run(args) -> dict:
       nbytes = model["fwd"] if mode == "fwd" else model["fwd"] + model["bwd"]
       min_bytes = model["fwd_min_hbm"] if mode == "fwd" else model["fwd_min_hbm"] + model["bwd_min_hbm"]
       for name in formulations:
-        if level == "sampler" and FORMULATIONS[name] is fused_attention_marker:
+        if level == "sampler" and FORMULATIONS[name] in ATTENTION_ONLY:
           continue  # no sampler-level form
         row = {"level": level, "mode": mode, "formulation": name, "bytes": nbytes, "min_hbm_bytes": min_bytes}
         try:

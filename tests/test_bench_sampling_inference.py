@@ -30,8 +30,11 @@ def test_sampling_bench_small(tmp_path, capsys):
   assert result["shapes"]["samples"] == 2 * 2 * 2 * 6**3 * 2 and result["mismatches"] == []
   rows = result["rows"]
   assert {(r["mode"], r["formulation"]) for r in rows} == {
-    (mode, name) for mode in ("fwd", "fwd+bwd") for name in sampling_bench.FORMULATIONS if name != "fused"
-  }  # the fused op has no sampler-level form
+    (mode, name)
+    for mode in ("fwd", "fwd+bwd")
+    for name in sampling_bench.FORMULATIONS
+    if name not in ("fused", "pallas")
+  }  # the fused op and its Pallas kernels have no sampler-level form
   for row in rows:
     assert row["agrees"] and "error" not in row, row
     _finite_positive(row, ["time_ms", "bytes", "min_hbm_bytes", "gbps", "fraction_of_peak", "compile_s"])
@@ -52,13 +55,14 @@ def test_sampling_bench_small(tmp_path, capsys):
   # The attention level swaps the sampler inside volume.multiview_deformable_attention.
   out = tmp_path / "attention.json"
   sampling_bench.main(
-    small_fwd_bwd[:-1] + ["--formulations=current,stacked,fused", "--levels=attention", f"--out={out}"]
+    small_fwd_bwd[:-1] + ["--formulations=current,stacked,fused,pallas", "--levels=attention", f"--out={out}"]
   )
   rows = json.loads(out.read_text())["rows"]
   assert [(r["level"], r["formulation"]) for r in rows] == [
     ("attention", "current"),
     ("attention", "stacked"),
     ("attention", "fused"),
+    ("attention", "pallas"),
   ]
   for row in rows:
     assert row["agrees"] and row["max_rel_err"] < 1e-4, row

@@ -3,8 +3,8 @@
 # H200; two parts of under 10 minutes each):
 # bf16 batch-64 train step of the paper configuration with the gather sampler (baseline), the
 # fused sampler (+ a profile whose compiled HLO bench/hlo_traffic.py splits into bytes per kernel),
-# the fused sampler + a 1^3 logit head; deformable attention at the attention level against four
-# separate gathers; action-chunk latency at batch 1.
+# the fused sampler + a 1^3 logit head; deformable attention at the attention level (gather
+# baseline, the Pallas kernels, the fused op, four separate gathers); action-chunk latency at batch 1.
 #
 #   OUT=runs/gpu_suite PART=train bash launch/gpu/train_step_suite.sh   # then PART=rest
 #
@@ -30,8 +30,9 @@ if [ "$PART" = train ]; then
   run 40 $PY bench/hlo_traffic.py /tmp/vdp_prof/paper_b64_bfloat16/hlo.txt --out="$OUT/hlo_fused.json"
 else
   run 270 $TS --set volume.sampler=fused --set tokens.logit_kernel=1 --out="$OUT/ts_fused_lk1.json"
-  run 80 $PY bench/sampling.py --sizes=paper --dtype=float32 --levels=attention \
-    --formulations=current,fused,four_gathers --out="$OUT/sampling.json"
+  # The Pallas kernels right after the baseline, so a step cut short still has their rows.
+  run 100 $PY bench/sampling.py --sizes=paper --dtype=float32 --levels=attention \
+    --formulations=current,pallas,fused,four_gathers --out="$OUT/sampling.json"
   run 200 $PY bench/inference.py --size=paper --dtype=bfloat16 --batch=1 --out="$OUT/inference_b1.json"
 fi
 echo "=== end $(date +%T)" >> "$L"

@@ -40,27 +40,30 @@ Ch = 8 channels per head, 32 x 32 maps; float32). What a kernel must move throug
             weights 262 (the per-query inputs, 884 MB) + output (B, N, heads, Ch) 524 MB
             = 1.43 GB, 0.43 ms at the H100's 3.35 TB/s;
   backward: the same inputs and the cotangent (1.43 GB read) + the gradients of every input
-            (maps 16.8 MB, zeroed first, + 884 MB) = 2.33 GB, 0.70 ms;
-  training step (fwd + bwd): 3.76 GB, 1.12 ms.
+            (maps 16.8 MB, zeroed first, + 884 MB) = 2.34 GB, 0.70 ms;
+  training step (fwd + bwd): 3.77 GB, 1.13 ms.
 The corner reads (4 x 131 M samples x 32 B = 16.8 GB per pass) and the atomic adds hit the L2,
 not HBM, as long as the maps fit it (64 x 64 maps are 67 MB: then part of them spills). The fused XLA
 path (``deformable_sample_fused``) instead materialises sample-sized tensors between its kernels:
 on the H100's compiled train step they are 64.6 GB of traffic per step (corner indices, weights and
 masks (512, 64000, 4, 4) of 2.1 GB each, samples and their cotangents; BENCHMARKS.md, "Where the
-train step's bytes go"), 19.3 ms at 3.35 TB/s, 17x this floor.
+train step's bytes go"), 19.3 ms at 3.35 TB/s, 17x this floor; measured at the attention level on an
+H200, the fused op's forward + backward took 40.8 ms (BENCHMARKS.md).
 
 Backend and what is verified. On GPU the kernels lower through Pallas's Triton backend, because
 they need per-lane gathers from and float atomic adds into HBM at computed addresses, which Triton
 expresses directly (a pointer tensor per load and per ``atomic_add``) and Mosaic GPU in jax 0.12
 does not (its copies are TMA slices). jax 0.12 marks the Pallas Triton backend deprecated: it
-still works and warns once at lowering time. Triton needs power-of-two tensor sizes, so on GPU
+still works and raises a DeprecationWarning when a kernel is lowered. Triton needs power-of-two tensor sizes, so on GPU
 block_q and Ch must be powers of two (checked; the paper's Ch = 8 and block_q = 128 are); V, P and
 heads are loop counts and may be anything; N is padded to a multiple of block_q with zero-weight
 queries (64,000 = 500 x 128 needs none). Verified: the values and all gradients in interpret mode
 on CPU against a float64 numpy reference, ``check_grads`` and the XLA ``deformable_sample_fused``
 (tests/test_deformable_pallas.py), and that both kernels lower to Triton IR for an H100
 (``jax.jit(...).lower(lowering_platforms=("cuda",))`` under an abstract H100 device). Not
-verified: Triton's compilation to PTX and any run on a GPU: no timing, no GPU numerics.
+verified: Triton's compilation to PTX and any run on a GPU: no timing, no GPU numerics. Known
+performance questions for that run: Pallas lowers ``atomic_add`` with acq_rel ordering (relaxed
+would do here, the API does not offer it), and block_q / NUM_WARPS are untuned.
 
 Interpret mode runs the grid sequentially and turns an atomic add into read, add, write of the
 indexed elements, which keeps only one of several adds to the same address within one call; the

@@ -128,12 +128,21 @@ def test_kernels_lower_to_triton_for_an_h100():
   compilation to PTX needs a GPU and is not checked here."""
   b, v, heads, h, w, ch, n, p = 1, 2, 4, 32, 32, 8, 256, 4
   f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)
-  args = (f32(b, v, heads, h, w, ch), f32(b, v, n, 2), f32(b, n, heads, p, 2), f32(b, n, heads, p), f32(b, v, n))
+  args = (
+    f32(b, v, heads, h, w, ch),
+    f32(b, v, n, 2),
+    f32(b, n, heads, p, 2),
+    f32(b, n, heads, p),
+    f32(b, v, n),
+  )
   loss = lambda *a: jnp.sum(deformable_sample_pallas(*a, interpret=False) ** 2)
   device = jax.sharding.AbstractDevice(device_kind="NVIDIA H100 80GB HBM3", num_cores=132, platform="gpu")
-  with jax.sharding.use_abstract_mesh(jax.sharding.AbstractMesh((1,), ("x",), abstract_device=device)):
-    with pytest.warns(DeprecationWarning, match="Pallas Triton backend is deprecated"):
-      lowered = jax.jit(jax.grad(loss, argnums=range(5))).trace(*args).lower(lowering_platforms=("cuda",))
+  mesh = jax.sharding.AbstractMesh((1,), ("x",), abstract_device=device)
+  with (
+    jax.sharding.use_abstract_mesh(mesh),
+    pytest.warns(DeprecationWarning, match="Pallas Triton backend is deprecated"),
+  ):
+    lowered = jax.jit(jax.grad(loss, argnums=range(5))).trace(*args).lower(lowering_platforms=("cuda",))
   text = lowered.as_text()
   assert text.count("__gpu$xla.gpu.triton") == 2  # the forward and the backward kernel
   assert 'name = "deformable_sample_fwd' in text and 'name = "deformable_sample_bwd' in text

@@ -397,7 +397,9 @@ def test_pallas_sampler_encoder_matches_fused():
   np.testing.assert_allclose(np.asarray(pallas_out), np.asarray(fused_out), rtol=1e-5, atol=1e-5)
   offsets_grad = fused_grads[0]["params"]["layer_0"]["cross_attention"]["sampling_offsets"]["kernel"]
   assert np.abs(np.asarray(offsets_grad)).max() > 0
-  for (path, got), want in zip(jax.tree_util.tree_leaves_with_path(pallas_grads), jax.tree.leaves(fused_grads)):
+  for (path, got), want in zip(
+    jax.tree_util.tree_leaves_with_path(pallas_grads), jax.tree.leaves(fused_grads)
+  ):
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-5, err_msg=str(path))
 
 

@@ -229,7 +229,9 @@ def _deformable_attention_core(value, reference_uv, valid, offsets, attention_we
   if sampler in ("fused", "pallas"):
     # Maps (B, V, heads, h, w, Ch) and one op for sampling + the sum over views and points.
     maps = jnp.transpose(value, (0, 1, 4, 2, 3, 5))
-    op = sampling.deformable_sample_fused if sampler == "fused" else deformable_pallas.deformable_sample_pallas
+    op = (
+      sampling.deformable_sample_fused if sampler == "fused" else deformable_pallas.deformable_sample_pallas
+    )
     out = op(maps, reference_uv, offsets, attention_weights, view_weight)
     return out, count > 0
   # One map per (batch, view, head): a free reshape after moving heads before (h, w).

@@ -447,7 +447,7 @@ def check_deformable_inputs(name, maps, reference_uv, offsets, attention_weights
   maps, reference_uv, offsets = jnp.asarray(maps), jnp.asarray(reference_uv), jnp.asarray(offsets)
   attention_weights, view_weights = jnp.asarray(attention_weights), jnp.asarray(view_weights)
   _check_features(maps, 6, name, "(B, V, heads, H, W, Ch)")
-  b, v, heads, height, width, channels = maps.shape
+  b, v, heads, height, width, _ = maps.shape
   n = reference_uv.shape[2] if reference_uv.ndim == 4 else -1
   p = offsets.shape[3] if offsets.ndim == 5 else -1
   expected = {

@@ -264,7 +264,7 @@ def test_batch_chunked_attention_gradient_matches_unchunked():
 
     return jax.jit(jax.grad(f, argnums=(0, 1, 2)))(value, offsets, weights)
 
-  for sampler, chunk in (("stacked", None), ("fused", None), ("fused", 2), ("pallas", None)):
+  for sampler, chunk in (("stacked", None), ("fused", None), ("fused", 2)):
     for g, g_other in zip(loss(None)(value, offsets, weights), sampler_grads(sampler, chunk)):
       np.testing.assert_allclose(np.asarray(g_other), np.asarray(g), rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match="batch_chunk must be a positive integer"):

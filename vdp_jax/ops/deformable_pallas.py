@@ -63,7 +63,10 @@ on CPU against a float64 numpy reference, ``check_grads`` and the XLA ``deformab
 (``jax.jit(...).lower(lowering_platforms=("cuda",))`` under an abstract H100 device). Not
 verified: Triton's compilation to PTX and any run on a GPU: no timing, no GPU numerics. Known
 performance questions for that run: Pallas lowers ``atomic_add`` with acq_rel ordering (relaxed
-would do here, the API does not offer it), and block_q / NUM_WARPS are untuned.
+would do here, the API does not offer it), and block_q / NUM_WARPS are untuned. Under a jit whose
+inputs are batch-sharded over several GPUs, XLA cannot partition the Triton custom call and gathers
+its operands onto every device (correct, not efficient); ``shard_map`` over the batch axis around
+the call would keep it per device, which is not done here.
 
 Interpret mode runs the grid sequentially and turns an atomic add into read, add, write of the
 indexed elements, which keeps only one of several adds to the same address within one call; the

@@ -4,6 +4,7 @@
 #
 #   OUT=runs/gpu_suite PART=pooling bash launch/gpu/train_step_suite.sh
 #   OUT=runs/gpu_suite PART=sampler bash launch/gpu/train_step_suite.sh
+#   OUT=runs/gpu_suite PART=both    bash launch/gpu/train_step_suite.sh   # one call: the essentials
 #
 # pooling: the token learner's pooling + aux coverage alone, XLA against the Pallas kernels
 #          (bench/token_pooling.py); the bf16 batch-64 paper train step with the gather sampler and
@@ -11,6 +12,8 @@
 # sampler: deformable attention alone with every sampler, Pallas included (bench/sampling.py); the
 #          baseline train step again and the one with both Pallas kernels; then batch-1 DDPM-100
 #          latency and (EXTRA=1) the fused XLA sampler's train step and the batch-256 throughput.
+# both:    each kernel alone beside its XLA baseline, then the baseline train step and the one with
+#          both kernels, with shorter limits (when only one device call is to be had).
 # The latency rows come last: a call cut at its 10 minutes still returns what finished.
 #
 # Each step has its own time limit and writes its JSON as soon as it ends, so a run cut short
@@ -28,7 +31,13 @@ TS="$PY bench/train_step.py --size=paper --batch=64 --dtype=bfloat16 --iters=5"
 run() { local t=$1; shift; echo "=== $(date +%T) $*" >> "$L"; timeout "$t" "$@" >> "$L" 2>&1; echo "rc=$? $(date +%T)" >> "$L"; }
 PART=${PART:-pooling}
 # A paper-size train step compiles for minutes on one GPU: each gets 220 s.
-if [ "$PART" = pooling ]; then
+if [ "$PART" = both ]; then
+  run 80 $PY bench/token_pooling.py --size=paper --out="$OUT/token_pooling.json"
+  run 100 $PY bench/sampling.py --sizes=paper --dtype=float32 --levels=attention \
+    --formulations=current,fused,pallas --out="$OUT/sampling.json"
+  run 200 $TS --out="$OUT/ts_gather.json"
+  run 200 $TS --set volume.sampler=pallas --set tokens.pooling=pallas --out="$OUT/ts_pallas_both.json"
+elif [ "$PART" = pooling ]; then
   run 100 $PY bench/token_pooling.py --size=paper --out="$OUT/token_pooling.json"
   run 220 $TS --out="$OUT/ts_gather.json"
   run 220 $TS --set tokens.pooling=pallas --out="$OUT/ts_pallas_pooling.json"

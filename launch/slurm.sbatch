@@ -6,9 +6,10 @@
 #   sbatch --nodes=4 launch/slurm.sbatch python -m vdp_jax.train ...        # 32 GPUs
 #   python launch/sweep.py ... --mode=print --launcher='sbatch launch/slurm.sbatch' | bash
 #
-# Each task gets one GPU (--gpus-per-task=1) and calls jax.distributed.initialize() (added below
-# as --config.distributed=True), which reads the coordinator address, the process count and this
-# process's id from SLURM's environment. Every process feeds its own slice of the global batch
+# Each task gets one GPU (--gpus-per-task=1) and runs the command through launch/multihost.py
+# --task, which adds --config.distributed=True: jax.distributed.initialize() then reads the
+# coordinator address, the process count and this process's id from SLURM's environment (the
+# test suite runs this script with launch/multihost.py --emulate=slurm standing in for srun). Every process feeds its own slice of the global batch
 # (vdp_jax.data.loader), the mesh spans all GPUs of all nodes. The workdir must be on a shared
 # filesystem: orbax writes one checkpoint from all processes, and a requeued job resumes from it.
 # SLURM sends SIGTERM before the time limit / on preemption (--signal), the run saves and exits,
@@ -37,4 +38,4 @@ fi
 export XLA_PYTHON_CLIENT_MEM_FRACTION="${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.9}"
 # --kill-on-bad-exit: one crashed process stops the others instead of leaving them blocked in a
 # collective. SIGTERM is forwarded by srun to every task.
-srun --kill-on-bad-exit=1 "$@" --config.distributed=True
+srun --kill-on-bad-exit=1 python launch/multihost.py --task -- "$@"

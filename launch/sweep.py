@@ -3,6 +3,7 @@ r"""Grid sweeps of config overrides: one workdir per run, local or cluster, and 
     python launch/sweep.py --config=configs/libero.py:spatial --workdir=runs/bs_sweep \
         --sweep='batch_size=[64,256,1024,4096]' --scale_lr=sqrt
     python launch/sweep.py ... --mode=print --launcher='sbatch launch/slurm.sbatch'   # cluster
+    python launch/sweep.py ... --mode=slurm --sbatch=nodes=2 --max_parallel=4           # job array
     python launch/sweep.py --workdir=runs/bs_sweep --summary_only                        # table again
 
 Each --sweep is `field=[v1, v2, ...]` (a Python literal list); several --sweep flags make the
@@ -11,21 +12,24 @@ own batch size (linear: lr * B / B0; sqrt: lr * sqrt(B / B0), the usual rule for
 optim.lr is itself swept. --set adds fixed overrides to every run. Runs go one after another
 on this machine (`--mode=local`, a failed run is recorded and the sweep goes on; a finished
 run is skipped on a re-run since its workdir resumes at total_steps), or their commands are
-printed for a cluster (`--mode=print`). The table lists every run's last logged metrics
-(metrics.jsonl) and is also written as <workdir>/summary.json and summary.md.
+printed for a cluster (`--mode=print`), or written as one SLURM job array whose task i
+trains point i (`--mode=slurm`: <workdir>/sweep.sbatch, then `sbatch` it; each task may span
+several GPUs or nodes through launch/multihost.py --task, as launch/slurm.sbatch does). The
+table lists every run's last logged metrics (metrics.jsonl) and is also written as
+<workdir>/summary.json and summary.md; the workdir may be any path epath reads (gs://...).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import sys
 from collections.abc import Sequence
 
 from vdp_jax.eval import report
 from vdp_jax.experiments import sweep
+from vdp_jax.paths import as_path
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,7 +41,11 @@ def build_parser() -> argparse.ArgumentParser:
   parser.add_argument("--scale_lr", choices=("none", "linear", "sqrt"), default="none")
   parser.add_argument("--base_lr", type=float, default=None, help="default: the config's optim.lr")
   parser.add_argument("--base_batch", type=int, default=None, help="default: the config's batch_size")
-  parser.add_argument("--mode", choices=("local", "print"), default="local")
+  parser.add_argument("--mode", choices=("local", "print", "slurm"), default="local")
+  parser.add_argument(
+    "--sbatch", action="append", default=[], help="KEY=VALUE #SBATCH option of --mode=slurm (repeatable)"
+  )
+  parser.add_argument("--max_parallel", type=int, default=None, help="--mode=slurm: array tasks at once")
   parser.add_argument(
     "--launcher", default="", help="prefix of printed commands, e.g. 'sbatch launch/slurm.sbatch'"
   )
@@ -74,15 +82,21 @@ def main(argv: Sequence[str] | None = None) -> int:
       print(shlex.join(prefix + ["python"] + run["argv"][1:]))
     return 0
 
-  os.makedirs(args.workdir, exist_ok=True)
+  workdir = as_path(args.workdir)
+  workdir.mkdir(parents=True, exist_ok=True)
+  if args.mode == "slurm":
+    options = dict(o.split("=", 1) if "=" in o else (o, None) for o in args.sbatch)
+    script = workdir / "sweep.sbatch"
+    script.write_text(sweep.slurm_array_script(runs, workdir, options, max_parallel=args.max_parallel))
+    print(f"{len(runs)} runs as a SLURM job array: sbatch {script}")
+    return 0
   failed = sweep.run_local(runs)
-  rows = sweep.summary_rows(args.workdir, runs)
+  rows = sweep.summary_rows(workdir, runs)
   table = report.sweep_table(rows, columns)
   print(table)
-  with open(os.path.join(args.workdir, "summary.md"), "w", encoding="utf-8") as f:
-    f.write(table + "\n")
-  with open(os.path.join(args.workdir, "summary.json"), "w", encoding="utf-8") as f:
-    json.dump([{**r, "overrides": run["overrides"]} for r, run in zip(rows, runs)], f, indent=1, default=str)
+  (workdir / "summary.md").write_text(table + "\n", encoding="utf-8")
+  records = [{**r, "overrides": run["overrides"]} for r, run in zip(rows, runs)]
+  (workdir / "summary.json").write_text(json.dumps(records, indent=1, default=str), encoding="utf-8")
   return 1 if failed else 0
 
 

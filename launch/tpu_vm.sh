@@ -6,7 +6,8 @@
 #       --config=configs/libero.py:spatial --workdir=gs://my-bucket/runs/libero_spatial
 #
 # `install` copies this checkout to every worker (~/vdp_jax) and installs it with the TPU jax
-# wheel; `train` runs `python -m vdp_jax.train ARGS --config.distributed=True` on all workers.
+# wheel; `train` runs `python -m vdp_jax.train ARGS` through `launch/multihost.py --task` (which
+# adds --config.distributed=True) on all workers.
 # jax.distributed.initialize() needs no arguments on TPU VMs (it reads the slice's metadata);
 # each host loads its own rows of the global batch, and the workdir must be visible to all
 # workers (a GCS bucket, or a shared disk). Datasets (data.paths) must exist on every worker.
@@ -33,7 +34,7 @@ case "$cmd" in
     ;;
   train)
     args=$(printf '%q ' "$@")
-    ssh_all "cd ~/vdp_jax && .venv/bin/python -m vdp_jax.train $args --config.distributed=True"
+    ssh_all "cd ~/vdp_jax && .venv/bin/python launch/multihost.py --task -- .venv/bin/python -m vdp_jax.train $args"
     ;;
   *)
     echo "usage: TPU_NAME=... ZONE=... bash launch/tpu_vm.sh install | train ARGS" >&2

@@ -1,10 +1,11 @@
-"""Data-parallel training of every method through `vdp_jax.train` on 1, 2 and 8 CPU devices.
+"""Data-parallel training of every method through `vdp_jax.train` on 1 and 8 CPU devices.
 
 Each device count runs in its own process (the fake device count is fixed when jax starts) and
 trains the four methods on the micro config's data with one global batch of 8, with the default
 ``transfer_guard="disallow"``: no hidden host-device or device-device copy may happen. The
-2-device runs stop after 2 steps and resume to 4, so a resumed sharded state is exercised too.
-Every logged loss must be the one-device loss (up to the order of the batch mean's sum).
+8-device runs stop after 2 steps and resume to 4, so a resumed sharded state is exercised too.
+Every logged loss must be the one-device loss (up to the order of the batch mean's sum). Two
+processes with two devices each are test_multi_process.py's.
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ def one_device(micro):
   return _losses(micro, 1, "4,")
 
 
-@pytest.mark.parametrize("devices, stops", [(2, "2, 4"), (8, "4,")])
+@pytest.mark.parametrize("devices, stops", [(8, "2, 4")])
 def test_every_method_trains_on_several_devices_with_the_one_device_losses(micro, one_device, devices, stops):
   losses = _losses(micro, devices, stops)
   for method in METHODS:

@@ -206,3 +206,76 @@ def test_best_metric_must_be_one_the_run_logs(micro):
     train.validate_config(config)
   names = train.logged_metrics(config)
   assert "train/bc_loss" in names and "train/diffusion_loss" not in names
+
+
+def test_init_from_loads_the_source_ema_weights_reinitialises_the_new_head_and_keeps_its_own_stats(micro, tmp_path):
+  """Fine-tuning: a VolumeDP run's EMA weights start a DiT-Block Policy run on other data (backbone
+  and decoder are shared, the image-token encoder is new); a changed decoder width is refused by
+  name. Workdirs are epath and pathlib paths, not str."""
+  other = tu.write_dataset(str(tmp_path), num_episodes=5, num_steps=12)
+  proc = tu.run_python(
+    f"""
+    import importlib.util, json, logging, pathlib
+    import jax, numpy as np
+    from etils import epath
+    from vdp_jax import checkpoint, train
+    from vdp_jax.data import rlds, transforms
+
+    lines = []
+    handler = logging.Handler(); handler.emit = lambda record: lines.append(record.getMessage())
+    logging.getLogger("vdp_jax").addHandler(handler)
+    spec = importlib.util.spec_from_file_location("micro", {micro["config"]!r})
+    module = importlib.util.module_from_spec(spec); spec.loader.exec_module(module)
+    source = epath.Path({str(tmp_path / "source")!r})
+    config = module.get_config()
+    assert train.train(config, source, stop_at_step=2)["step"] == 2
+    _, source_ema, _ = checkpoint.load_policy(source / "checkpoints")
+
+    tuned = pathlib.Path({str(tmp_path / "tuned")!r})
+    config = module.get_config()
+    with config.unlocked():
+      config.model.method = "dit_block_policy"
+      config.init_from = f"{{source}}@2"
+      config.optim.lr = 0.0  # the step leaves the loaded weights as they are
+      config.data.paths = ({other!r},)
+      config.data.norm_stats_cache = {str(tmp_path / "stats")!r}
+    assert train.train(config, tuned, stop_at_step=1)["step"] == 1
+    _, tuned_ema, saved = checkpoint.load_policy(tuned / "checkpoints")
+    src = {{jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(source_ema)[0]}}
+    same, fresh = [], []
+    for k, v in jax.tree_util.tree_flatten_with_path(tuned_ema)[0]:
+      name = jax.tree_util.keystr(k)
+      (same if name in src and np.array_equal(np.asarray(src[name]), np.asarray(v)) else fresh).append(name)
+    _, norm_stats, _ = checkpoint.read_config(tuned / "checkpoints")
+    own = transforms.compute_norm_stats(rlds.RLDSDataset({other!r}), {str(tmp_path / "stats")!r})
+    _, source_stats, _ = checkpoint.read_config(source / "checkpoints")
+
+    wide = module.get_config()
+    with wide.unlocked():
+      wide.model.decoder.width = 64
+      wide.init_from = str(source)
+    try:
+      train.train(wide, epath.Path({str(tmp_path / "wide")!r}), stop_at_step=1)
+      refused = ""
+    except checkpoint.InitFromError as err:
+      refused = str(err)
+    print(json.dumps({{
+      "same": same, "fresh": fresh, "log": [l for l in lines if l.startswith("init_from")],
+      "own_stats": norm_stats["action"] == own["action"], "source_stats": norm_stats["action"] == source_stats["action"],
+      "refused": refused, "method": saved.model.method,
+    }}))
+    """,
+    tu.child_env(micro["cache"]),
+    timeout=900,
+  )
+  report = json.loads(proc.stdout.strip().splitlines()[-1])
+  assert report["method"] == "dit_block_policy"
+  assert any(name.startswith("['decoder']") for name in report["same"]), report
+  assert any(name.startswith("['backbone']") for name in report["same"]), report
+  assert report["fresh"], report
+  log = report["log"][0]
+  assert "(EMA weights)" in log and f"{len(report['fresh'])} re-initialised" in log, log
+  for name in report["fresh"]:  # every parameter not taken from the source is listed, as new
+    assert f"re-initialised: {name} (absent -> " in log, (name, log)
+  assert report["own_stats"] and not report["source_stats"], report
+  assert "config.init_from: parameter" in report["refused"] and "decoder.width: 32 -> 64" in report["refused"], report

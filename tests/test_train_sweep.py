@@ -73,7 +73,12 @@ def test_print_mode_writes_cluster_commands(capsys):
   assert "--workdir=/runs/s/seed=1" in lines[1] and "--config.seed=1" in lines[1]
 
 
-def test_summary_table_reads_last_metrics(tmp_path):
+@pytest.mark.parametrize("path_type", ["str", "pathlib", "epath"])
+def test_summary_table_reads_last_metrics(tmp_path, path_type):
+  import pathlib  # pylint: disable=import-outside-toplevel
+
+  from etils import epath  # pylint: disable=import-outside-toplevel
+
   for name, loss in (("a", 0.5), ("b", 0.25)):
     os.makedirs(tmp_path / name)
     with open(tmp_path / name / "metrics.jsonl", "w") as f:
@@ -81,7 +86,8 @@ def test_summary_table_reads_last_metrics(tmp_path):
       f.write(json.dumps({"step": 10, "train/loss": loss, "eval/poke_cube/success_rate": 0.75}) + "\n")
       f.write('{"step": 11, "train/lo')  # a line cut by a killed run is ignored
   os.makedirs(tmp_path / "empty")
-  table = report.sweep_table(sweep.summary_rows(str(tmp_path)))
+  workdir = {"str": str, "pathlib": pathlib.Path, "epath": epath.Path}[path_type](tmp_path)
+  table = report.sweep_table(sweep.summary_rows(workdir))
   lines = table.splitlines()
   assert lines[0] == "| run | status | step | train/loss | eval/poke_cube/success_rate |"
   assert lines[2] == "| a | done | 10 | 0.5 | 0.75 |" and lines[3] == "| b | done | 10 | 0.25 | 0.75 |"
@@ -139,3 +145,47 @@ def test_string_overrides_are_passed_bare():
   )
   argv = runs[0]["argv"]
   assert "--config.eval.sampler=ddpm" in argv and "--config.data.paths=('a',)" in argv
+
+
+def test_slurm_mode_writes_a_job_array_whose_task_index_picks_the_run(tmp_path):
+  workdir = tmp_path / "sweep"
+  code = sweep_cli.main(
+    [
+      "--config=configs/mjx.py:poke_cube",
+      f"--workdir={workdir}",
+      "--sweep=seed=[0,1,2]",
+      "--mode=slurm",
+      "--sbatch=nodes=2",
+      "--sbatch=exclusive",
+      "--max_parallel=2",
+    ]
+  )
+  assert code == 0
+  script = (workdir / "sweep.sbatch").read_text()
+  assert "#SBATCH --array=0-2%2" in script and "#SBATCH --nodes=2" in script
+  assert "#SBATCH --exclusive\n" in script and f"#SBATCH --output={workdir}/slurm-%A_%a.out" in script
+  # The array task runs with SLURM's variables; srun stands in as a script that prints its argv.
+  fake = tmp_path / "bin"
+  fake.mkdir()
+  (fake / "srun").write_text('#!/usr/bin/env bash\nprintf "%s\\n" "$@"\n')
+  (fake / "srun").chmod(0o755)
+  env = {**os.environ, "PATH": f"{fake}{os.pathsep}{os.environ['PATH']}"}
+  for task in range(3):
+    proc = subprocess.run(
+      ["bash", str(workdir / "sweep.sbatch")],
+      env={**env, "SLURM_ARRAY_TASK_ID": str(task)},
+      capture_output=True,
+      text=True,
+      check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    argv = proc.stdout.splitlines()[1:]  # after "sweep task i: ..."
+    assert argv[:4] == ["--kill-on-bad-exit=1", "python", "launch/multihost.py", "--task"], argv
+    assert argv[5:8] == ["python", "-m", "vdp_jax.train"], argv
+    assert f"--workdir={workdir}/seed={task}" in argv and f"--config.seed={task}" in argv, argv
+  beyond = subprocess.run(
+    ["bash", str(workdir / "sweep.sbatch")], env={**env, "SLURM_ARRAY_TASK_ID": "3"}, capture_output=True, text=True
+  )
+  assert beyond.returncode == 2 and "the sweep has 3 runs" in beyond.stderr
+  outside = subprocess.run(["bash", str(workdir / "sweep.sbatch")], env=env, capture_output=True, text=True)
+  assert outside.returncode != 0 and "not a SLURM array task" in outside.stderr

@@ -31,7 +31,10 @@ from typing import Any
 import jax
 import ml_collections
 import orbax.checkpoint as ocp
+from etils import epath
 from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
+
+from vdp_jax.paths import as_path, is_uri
 
 ITEMS = ("state", "config", "norm_stats")
 log = logging.getLogger("vdp_jax.checkpoint")
@@ -72,7 +75,7 @@ class Checkpointer:
       )
     if best_mode not in ("min", "max"):
       raise ValueError(f"Checkpointer: best_mode must be 'min' or 'max'; got {best_mode!r}")
-    self.directory = os.path.abspath(os.fspath(directory))
+    self.directory: epath.Path = as_path(directory)  # local or an object store (gs://...)
     self.every = int(every)
     self.best_metric = best_metric
     policies = [pp.LatestN(n=keep)]
@@ -147,17 +150,18 @@ class Checkpointer:
     )
     return out["state"], out["config"], out["norm_stats"]
 
-  def set_aside(self, step: int) -> str:
+  def set_aside(self, step: int) -> epath.Path:
     """Moves the unrestorable checkpoint of `step` out of the directory orbax manages, into
     `<workdir>/corrupt_checkpoints/<step>` (kept for inspection), so that a new save of that step
     and retention no longer see it; returns where it went."""
-    target = os.path.join(os.path.dirname(self.directory), "corrupt_checkpoints", str(step))
+    aside = self.directory.parent / "corrupt_checkpoints"
+    target = aside / str(step)
     n = 1
-    while os.path.exists(target):
-      target = os.path.join(os.path.dirname(self.directory), "corrupt_checkpoints", f"{step}-{n}")
+    while target.exists():
+      target = aside / f"{step}-{n}"
       n += 1
-    os.makedirs(os.path.dirname(target), exist_ok=True)
-    os.rename(os.path.join(self.directory, str(step)), target)
+    aside.mkdir(parents=True, exist_ok=True)
+    (self.directory / str(step)).rename(target)
     self.manager.reload()
     return target
 
@@ -170,23 +174,23 @@ class Checkpointer:
     self.manager.close()
 
 
-def _step_and_manager_dir(directory: str | os.PathLike, step: int | None) -> tuple[str, int | None]:
+def _step_and_manager_dir(directory: str | os.PathLike, step: int | None) -> tuple[epath.Path, int | None]:
   """(the directory of orbax steps, step): a path to one step's directory (``.../checkpoints/3000``)
   is accepted for its parent and that step."""
-  path = os.path.abspath(os.fspath(directory))
-  name = os.path.basename(path)
-  if name.isdigit() and all(os.path.isdir(os.path.join(path, item)) for item in ("state", "config")):
+  path = as_path(directory)
+  name = path.name
+  if name.isdigit() and all((path / item).is_dir() for item in ("state", "config")):
     if step is not None and step != int(name):
       raise ValueError(f"{path} is the checkpoint of step {name}, but step={step} was asked for")
-    return os.path.dirname(path), int(name)
+    return path.parent, int(name)
   return path, step
 
 
-def _missing_checkpoint_error(directory: str) -> FileNotFoundError:
+def _missing_checkpoint_error(directory: epath.Path) -> FileNotFoundError:
   """The error for a directory holding no finished checkpoint, saying what it holds instead."""
-  if not os.path.isdir(directory):
+  if not directory.is_dir():
     return FileNotFoundError(f"checkpoint directory {directory} does not exist")
-  entries = sorted(os.listdir(directory))
+  entries = sorted(p.name for p in directory.iterdir())
   unfinished = [e for e in entries if "tmp" in e]
   if unfinished:
     return FileNotFoundError(
@@ -246,7 +250,7 @@ def read_config(
     FileNotFoundError: naming the directory, when it holds no finished checkpoint (or not `step`).
   """
   directory, step = _step_and_manager_dir(directory, step)
-  if not os.path.isdir(directory):
+  if not directory.is_dir():
     raise _missing_checkpoint_error(directory)
   options = ocp.CheckpointManagerOptions(read_only=True, save_interval_steps=0, create=False)
   with _absl_warnings_off():  # orbax warns that a read-only manager is read-only, on every open
@@ -290,7 +294,7 @@ def load_policy(directory: str | os.PathLike, step: int | None = None, use_ema: 
   abstract = jax.tree.map(
     lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=device), jax.eval_shape(policy.init, jax.random.key(0))
   )
-  state_dir = os.path.join(directory, str(step), "state")
+  state_dir = directory / str(step) / "state"
   with ocp.PyTreeCheckpointer() as reader:
     saved = set(reader.metadata(state_dir).item_metadata.tree)
     name = "ema_params" if use_ema and "ema_params" in saved else "params"
@@ -418,7 +422,10 @@ class WorkdirLock:
   """
 
   def __init__(self, workdir: str | os.PathLike):
-    self.path = os.path.join(os.path.abspath(os.fspath(workdir)), ".lock")
+    # flock needs a local (or network-mounted) file: an object store has no locks, so there
+    # the lock is skipped with a warning (acquire).
+    self.workdir = as_path(workdir)
+    self.path = os.fspath(self.workdir / ".lock")
     self._fd: int | None = None
 
   @staticmethod
@@ -438,7 +445,7 @@ class WorkdirLock:
     return holder if isinstance(holder, dict) else {}
 
   def _locked_error(self, holder: Mapping[str, Any]) -> ResumeError:
-    workdir = os.path.dirname(self.path)
+    workdir = self.workdir
     who = self._describe(holder) if holder else "another process"
     return ResumeError(
       f"workdir {workdir} is in use by {who}: two trainers in one workdir would interleave metrics and "
@@ -449,6 +456,10 @@ class WorkdirLock:
 
   def acquire(self) -> "WorkdirLock":
     import fcntl  # pylint: disable=import-outside-toplevel
+
+    if is_uri(self.workdir):
+      log.warning("workdir %s is an object store, which has no file locks: start one trainer there only", self.workdir)
+      return self
 
     while True:
       fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -523,3 +534,67 @@ def _holder_alive(holder: Mapping[str, Any]) -> bool:
   except (PermissionError, KeyError, TypeError, ValueError):
     return True
   return True
+
+
+# ----------------------------------------------------------------------------- fine-tuning
+class InitFromError(ValueError):
+  """config.init_from names a checkpoint whose parameters do not fit this model; the message
+  names the parameter, both shapes and the config fields that differ."""
+
+
+# The model fields whose change is expected to change parameter shapes or the parameter tree:
+# parameters they reshape or add are initialised afresh (and listed), all others must fit.
+REINIT_FIELDS = ("model.num_cameras", "model.action_dim", "model.method")
+
+
+def parse_init_from(spec: str) -> tuple[epath.Path, int | None]:
+  """'DIR' or 'DIR@STEP' -> (checkpoints directory, step or None for the latest). DIR is a
+  checkpoints directory, one step's directory or a workdir holding checkpoints/."""
+  where, sep, step = str(spec).rpartition("@")
+  if not sep or not step.isdigit():
+    where, step = str(spec), ""
+  path = as_path(where)
+  if (path / "checkpoints").is_dir():
+    path = path / "checkpoints"
+  return path, int(step) if step else None
+
+
+def _flat(tree: Any) -> dict[str, Any]:
+  return {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def merge_init_params(
+  source: Any, target: Any, source_config: Mapping[str, Any], config: Mapping[str, Any]
+) -> tuple[Any, list[str], list[str]]:
+  """`target` (this run's fresh parameters) with every leaf that `source` has at the same path and
+  shape replaced by the source's value; returns (merged, loaded paths, re-initialised lines).
+
+  A leaf the source lacks, or one whose shape differs while one of REINIT_FIELDS changed, keeps
+  its fresh value and is listed as "path (source shape -> new shape)".
+
+  Raises:
+    InitFromError: a shape differs although none of REINIT_FIELDS changed.
+  """
+  src, new = _flat(source), _flat(target)
+  changed, _ = config_changes(source_config, config)
+  expected = [c for c in changed if c.split(":")[0] in REINIT_FIELDS]
+  loaded, fresh = [], []
+  merged = {}
+  for path, value in new.items():
+    old = src.get(path)
+    if old is not None and tuple(old.shape) == tuple(value.shape):
+      merged[path] = old
+      loaded.append(path)
+      continue
+    if old is not None and not expected:
+      model_changes = [c for c in changed if c.startswith("model.")]
+      raise InitFromError(
+        f"config.init_from: parameter {path} has shape {tuple(old.shape)} in the checkpoint but "
+        f"{tuple(value.shape)} in this model; model fields that differ (checkpoint -> now): "
+        f"{'; '.join(model_changes) or 'none'}. Only a change of "
+        f"{', '.join(f.removeprefix('model.') for f in REINIT_FIELDS)} re-initialises parameters"
+      )
+    merged[path] = value
+    fresh.append(f"{path} ({'absent' if old is None else tuple(old.shape)} -> {tuple(value.shape)})")
+  leaves = [merged[jax.tree_util.keystr(k)] for k, _ in jax.tree_util.tree_flatten_with_path(target)[0]]
+  return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(target), leaves), loaded, fresh

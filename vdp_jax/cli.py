@@ -347,7 +347,9 @@ def run_app(
       # device notice) would bury the command's own output; --verbosity=0 brings it back.
       absl_logging.set_verbosity(absl_logging.WARNING)
     output = next((getattr(args, n) for n in OUTPUT_FLAGS if getattr(args, n, None)), None)
-    with exit_on_disk_full(prog, where=output and os.path.abspath(output)):
+    from vdp_jax.paths import as_path  # pylint: disable=import-outside-toplevel
+
+    with exit_on_disk_full(prog, where=output and os.fspath(as_path(output))):
       status = run(args)
     return status if isinstance(status, int) else 0
 

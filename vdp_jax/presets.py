@@ -156,7 +156,13 @@ def train_config(size: str = "paper") -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   c.model = model_config(size)
   c.seed = 0
+  # Fine-tuning: 'DIR[@STEP]' (a run's workdir or checkpoints directory) starts from that
+  # checkpoint's EMA parameters (vdp_jax.train.init_from_checkpoint); "" starts from scratch.
+  c.init_from = ""
   c.batch_size = 64  # global, all hosts together
+  # Micro-batches per update, accumulated inside the jitted step: one update of batch_size
+  # samples with the activation memory of batch_size / grad_accum (vdp_jax.trainer).
+  c.grad_accum = 1
   c.total_steps = 100_000
 
   c.data = ml_collections.ConfigDict()
@@ -177,7 +183,11 @@ def train_config(size: str = "paper") -> ml_collections.ConfigDict:
   c.data.check_bounds = True
 
   c.optim = ml_collections.ConfigDict()
-  c.optim.lr = 1e-4  # peak learning rate
+  c.optim.lr = 1e-4  # peak learning rate (at optim.lr_reference_batch, see lr_scaling)
+  # How the peak rate follows batch_size: "none" (lr as given), "linear" (lr * B / B0, Goyal et
+  # al. for SGD) or "sqrt" (lr * sqrt(B / B0), the usual rule for Adam), B0 = lr_reference_batch.
+  c.optim.lr_scaling = "none"
+  c.optim.lr_reference_batch = 64
   c.optim.warmup_steps = 500
   c.optim.end_lr_ratio = 0.0  # cosine decays to lr * end_lr_ratio at total_steps
   c.optim.b1 = 0.95
@@ -215,7 +225,9 @@ def train_config(size: str = "paper") -> ml_collections.ConfigDict:
 
   c.log_every = 50
   c.progress = True  # tqdm bar with ETA on process 0
-  c.distributed = False  # jax.distributed.initialize() (SLURM / TPU VM / env-configured)
+  c.distributed = False  # join a multi-process run (vdp_jax.distributed; launch/multihost.py)
+  # A process silent this long counts as dead, and every other one aborts naming it.
+  c.distributed_heartbeat_s = 100
   c.transfer_guard = "disallow"  # jax_transfer_guard around the train step: no hidden copies
   return c
 

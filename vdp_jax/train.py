@@ -37,6 +37,7 @@ from vdp_jax import sharding as sharding_lib
 from vdp_jax.data import loader as loader_lib
 from vdp_jax.data import rlds, schema, transforms
 from vdp_jax.eval.training_eval import MJXEvaluator
+from vdp_jax.paths import PathLike, as_path, is_uri
 
 log = logging.getLogger("vdp_jax.train")
 
@@ -63,7 +64,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
   paths = tuple(p for p in config.data.paths if p)
   need(bool(paths), "data.paths", "no RLDS dataset directories; pass --config.data.paths=\"('DIR',)\"")
   for p in paths:
-    need(os.path.isdir(p), "data.paths", f"{p!r} is not a directory")
+    need(as_path(p).is_dir(), "data.paths", f"{p!r} is not a directory")
   if config.data.get("check_bounds", True):
     try:
       rlds.check_dataset_bounds(paths, m.volume.bounds)
@@ -82,6 +83,9 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     "data.cameras",
     f"{cameras} names {len(cameras)} cameras but model.num_cameras is {config.model.num_cameras}",
   )
+  if config.get("init_from"):
+    source, _ = checkpoint_lib.parse_init_from(config.init_from)
+    need(source.is_dir(), "init_from", f"{config.init_from!r}: no checkpoint directory {source}")
   need(config.batch_size >= 1, "batch_size", f"must be >= 1, got {config.batch_size}")
   need(config.total_steps >= 1, "total_steps", f"must be >= 1, got {config.total_steps}")
   devices = jax.device_count()
@@ -89,6 +93,19 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     config.batch_size % devices == 0,
     "batch_size",
     f"{config.batch_size} is not divisible by the {devices} devices of the data axis",
+  )
+  accum = config.get("grad_accum", 1)
+  need(accum >= 1, "grad_accum", f"must be >= 1, got {accum}")
+  need(
+    config.batch_size % (devices * accum) == 0,
+    "grad_accum",
+    f"batch_size {config.batch_size} is not divisible by {devices} devices x {accum} micro-batches "
+    f"(each device's rows are split into grad_accum equal parts)",
+  )
+  need(
+    config.optim.get("lr_scaling", "none") in trainer.LR_SCALINGS,
+    "optim.lr_scaling",
+    f"must be one of {trainer.LR_SCALINGS}, got {config.optim.get('lr_scaling')!r}",
   )
   need(
     config.checkpoint.best_mode in ("min", "max"),
@@ -205,27 +222,35 @@ def make_loader(config: ml_collections.ConfigDict, mesh, start_batch: int = 0) -
 class MetricWriter:
   """Scalars to TensorBoard (tensorboardX, if installed) and to metrics.jsonl; process 0 only.
 
+  A local metrics.jsonl is appended to and flushed per write; an object store has no appends, so
+  there the file is rewritten whole (a few hundred kB over a long run) at each write.
+
   A resumed run (`resume_step`, 0 for a fresh start) first drops the rows of steps after it:
   those were logged by a run that stopped (SIGKILL, a crash) before checkpointing them, and are
   logged again as the steps are retrained, so every step appears once. TensorBoard is told the
   same through `purge_step`.
   """
 
-  def __init__(self, workdir: str, enabled: bool = True, resume_step: int = 0):
+  def __init__(self, workdir: PathLike, enabled: bool = True, resume_step: int = 0):
     self.enabled = enabled
     self.tb = None
     self.jsonl = None
+    self._rows: list[str] | None = None  # an object store's whole file, rewritten per write
     if not enabled:
       return
-    path = os.path.join(workdir, "metrics.jsonl")
-    _drop_rows_after(path, resume_step)
-    # Open for the whole run (closed in close()), flushed after every write.
-    self.jsonl = open(path, "a", encoding="utf-8")  # noqa: SIM115
+    workdir = as_path(workdir)
+    self.path = workdir / "metrics.jsonl"
+    _drop_rows_after(self.path, resume_step)
+    if is_uri(self.path):
+      self._rows = self.path.read_text(encoding="utf-8").splitlines(True) if self.path.exists() else []
+    else:
+      # Open for the whole run (closed in close()), flushed after every write.
+      self.jsonl = self.path.open("a", encoding="utf-8")  # noqa: SIM115
     try:
       from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
 
       purge = resume_step + 1 if resume_step else None
-      self.tb = SummaryWriter(os.path.join(workdir, "tb"), purge_step=purge)
+      self.tb = SummaryWriter(os.fspath(workdir / "tb"), purge_step=purge)
     except ImportError:
       log.warning(
         "tensorboardX is not installed (pip install 'tensorboardX>=2.6'): metrics go to metrics.jsonl only"
@@ -235,8 +260,13 @@ class MetricWriter:
     if not self.enabled:
       return
     values = {k: float(v) for k, v in values.items()}
-    self.jsonl.write(json.dumps({"step": int(step), **values}) + "\n")
-    self.jsonl.flush()
+    line = json.dumps({"step": int(step), **values}) + "\n"
+    if self._rows is not None:
+      self._rows.append(line)
+      self.path.write_text("".join(self._rows), encoding="utf-8")
+    else:
+      self.jsonl.write(line)
+      self.jsonl.flush()
     if self.tb is not None:
       for key, value in values.items():
         self.tb.add_scalar(key, value, step)
@@ -253,13 +283,13 @@ class MetricWriter:
       self.tb.close()
 
 
-def _drop_rows_after(path: str, step: int) -> None:
+def _drop_rows_after(path: PathLike, step: int) -> None:
   """Rewrites the metrics file `path` without its rows of steps > `step` (and without a last line cut
   off by a kill); the new file replaces the old one in one rename."""
-  if not os.path.exists(path):
+  path = as_path(path)
+  if not path.exists():
     return
-  with open(path, encoding="utf-8") as f:
-    lines = f.readlines()
+  lines = path.read_text(encoding="utf-8").splitlines(True)
   kept = []
   for line in lines:
     try:
@@ -270,10 +300,9 @@ def _drop_rows_after(path: str, step: int) -> None:
       kept.append(line if line.endswith("\n") else line + "\n")
   if kept == lines:
     return
-  tmp = path + ".tmp"
-  with open(tmp, "w", encoding="utf-8") as f:
-    f.writelines(kept)
-  os.replace(tmp, path)
+  tmp = path.parent / (path.name + ".tmp")
+  tmp.write_text("".join(kept), encoding="utf-8")
+  tmp.replace(path)
 
 
 def _progress(config, total: int, initial: int):
@@ -353,9 +382,71 @@ def restore_latest_good(ckpt, abstract, steps: list[int], config, bad: dict[int,
   )
 
 
+# ----------------------------------------------------------------------------- fine-tuning
+def init_from_checkpoint(config: ml_collections.ConfigDict, state, shardings):
+  """`state` with the EMA parameters of the checkpoint config.init_from ('DIR[@STEP]') as both its
+  parameters and their EMA; the optimiser state stays fresh (a new run), and the normalisation
+  statistics stay this run's own (computed from its data before). The EMA weights are the ones
+  the source run evaluates and serves with. Parameters the checkpoint lacks, or whose shape
+  changed with the camera count, action dimension or method, keep their fresh initialisation and
+  are listed; any other shape change raises checkpoint.InitFromError."""
+  directory, step = checkpoint_lib.parse_init_from(config.init_from)
+  _, source, source_config = checkpoint_lib.load_policy(directory, step, use_ema=True)
+  _, _, step = checkpoint_lib.read_config(directory, step)
+  now = json.loads(config.to_json_best_effort())
+  merged, loaded, fresh = checkpoint_lib.merge_init_params(
+    jax.device_get(source), state.params, source_config.to_dict(), now
+  )
+  unused = len(jax.tree.leaves(source)) - len(loaded)
+
+  def place(tree, fresh_tree):
+    def one(value, fresh_value, sharding):
+      if value is fresh_value:
+        return fresh_value
+      host = np.asarray(value)
+      return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+    return jax.tree.map(one, tree, fresh_tree, shardings.params)
+
+  ema_merged, _, _ = checkpoint_lib.merge_init_params(
+    jax.device_get(source), state.ema_params, source_config.to_dict(), now
+  )
+  log.warning(
+    "init_from %s step %d (EMA weights): %d of %d parameter arrays loaded, %d re-initialised%s%s",
+    directory,
+    step,
+    len(loaded),
+    len(jax.tree.leaves(state.params)),
+    len(fresh),
+    "".join(f"\n  re-initialised: {line}" for line in fresh),
+    f"\n  {unused} arrays of the checkpoint are not used by this model" if unused else "",
+  )
+  return state.replace(params=place(merged, state.params), ema_params=place(ema_merged, state.ema_params))
+
+
 # ----------------------------------------------------------------------------- train
+# How long a process waits for the slowest one to compile the train step (a large model on a
+# busy host takes minutes; a process that dies meanwhile is caught by the heartbeat instead).
+COMPILE_BARRIER_TIMEOUT_S = 3600
+
+
+def _compile_everywhere(step_fn, state, batch, rng):
+  """`step_fn` compiled for these arguments, returned once every process has compiled it.
+
+  A process joining a collective gets about 30 s to find its peers (gloo's context set-up, and
+  NCCL's is similar), while compile times differ between processes (each compiles, or reads
+  the compilation cache, on its own). The barrier runs on the coordination service, not on a
+  collective, so it has a timeout of its own."""
+  compiled = step_fn.lower(state, batch, rng).compile()
+  if jax.process_count() > 1:
+    import orbax.checkpoint as ocp  # pylint: disable=import-outside-toplevel
+
+    ocp.multihost.sync_global_processes("vdp_train_step_compiled", timeout=COMPILE_BARRIER_TIMEOUT_S)
+  return compiled
+
+
 def train(
-  config: ml_collections.ConfigDict, workdir: str, stop_at_step: int | None = None, evaluator: Any = None
+  config: ml_collections.ConfigDict, workdir: PathLike, stop_at_step: int | None = None, evaluator: Any = None
 ) -> dict[str, Any]:
   """Trains (or resumes) a run; returns {"step", "metrics" (of the last step), "stopped" reason}.
 
@@ -364,7 +455,8 @@ def train(
 
   Args:
     config: a train config (vdp_jax/presets.py `train_config` fields).
-    workdir: run directory; an existing checkpoint there is resumed (the newest that restores).
+    workdir: run directory (a str, os.PathLike or epath.Path; local or an object store such as
+      gs://bucket/run); an existing checkpoint there is resumed (the newest that restores).
     stop_at_step: stop early at this step (checkpointed); None: config.total_steps.
     evaluator: optional object with `run(step, params) -> dict of scalars` (default: an MJX
       evaluator when config.eval.every > 0).
@@ -375,7 +467,8 @@ def train(
       or none of its checkpoints restores.
   """
   validate_config(config)
-  os.makedirs(workdir, exist_ok=True)
+  workdir = as_path(workdir)
+  workdir.mkdir(parents=True, exist_ok=True)
   is_main = jax.process_index() == 0
   total = int(config.total_steps)
   stop = min(total, int(stop_at_step)) if stop_at_step is not None else total
@@ -389,7 +482,7 @@ def train(
     return _train(config, workdir, stop, evaluator, guard)
 
 
-def _train(config, workdir: str, stop: int, evaluator, guard) -> dict[str, Any]:
+def _train(config, workdir, stop: int, evaluator, guard) -> dict[str, Any]:
   is_main = jax.process_index() == 0
 
   # Mesh: every device of every host along one `data` axis.
@@ -398,7 +491,7 @@ def _train(config, workdir: str, stop: int, evaluator, guard) -> dict[str, Any]:
   # Checkpoint first: a resumed run takes its normalisation statistics from the checkpoint,
   # so a dataset edited in between cannot silently change what the network's inputs mean.
   ckpt = checkpoint_lib.Checkpointer(
-    os.path.join(workdir, "checkpoints"),
+    workdir / "checkpoints",
     every=config.checkpoint.every,
     keep=config.checkpoint.keep,
     keep_best=config.checkpoint.keep_best,
@@ -418,13 +511,22 @@ def _train(config, workdir: str, stop: int, evaluator, guard) -> dict[str, Any]:
         bad[s] = _short(err)
         continue
       saved = s
-      check_same_model(saved_config, config, os.path.join(ckpt.directory, str(s)))
+      check_same_model(saved_config, config, os.fspath(ckpt.directory / str(s)))
       break
     if steps and saved is None:
       restore_latest_good(ckpt, None, steps, config, bad)  # raises, listing the errors
 
     # Input.
     loader = make_loader(config, mesh)
+    lo, hi = loader.local_rows
+    log.info(
+      "input: process %d of %d loads rows [%d, %d) of each global batch of %d",
+      jax.process_index(),
+      jax.process_count(),
+      lo,
+      hi,
+      config.batch_size,
+    )
     if saved is None:
       norm_stats = loader.norm_stats(config.data.norm_stats_cache or None)
     for warning in check_bounds_cover(config, norm_stats):
@@ -437,21 +539,27 @@ def _train(config, workdir: str, stop: int, evaluator, guard) -> dict[str, Any]:
     tx, schedule = trainer.make_optimizer(config)
 
     # State: born sharded, or restored onto the same shardings.
-    rng = jax.random.key(config.seed)
-    init_rng, train_rng = jax.random.split(rng)
+    # Keys are made by a jitted function with a replicated output: a multi-process mesh has
+    # devices this process cannot address, so a host-made key could not be placed on it.
+    init_rng, train_rng = jax.jit(
+      lambda: tuple(jax.random.split(jax.random.key(config.seed))),
+      out_shardings=(sharding_lib.replicated(mesh),) * 2,
+    )()
     if saved is None:
       state, shardings = trainer.init_train_state(policy, tx, mesh, init_rng, config)
+      if config.get("init_from"):
+        state = init_from_checkpoint(config, state, shardings)
     else:
       abstract, shardings = trainer.abstract_train_state(policy, tx, mesh, config)
       state, resume_step = restore_latest_good(ckpt, abstract, [s for s in steps if s <= saved], config, bad)
       log.info("resumed from %s at step %d", ckpt.directory, resume_step)
+      if config.get("init_from"):
+        log.info("init_from is not used: the run resumes from its own checkpoint")
     start = int(jax.device_get(state.step))
-    train_rng = jax.device_put(train_rng, sharding_lib.replicated(mesh))
     step_fn = trainer.make_train_step(policy, tx, schedule, config, shardings, mesh)
 
     if is_main:
-      with open(os.path.join(workdir, "config.json"), "w", encoding="utf-8") as f:
-        f.write(config.to_json_best_effort(indent=2))
+      (workdir / "config.json").write_text(config.to_json_best_effort(indent=2), encoding="utf-8")
     writer = MetricWriter(workdir, enabled=is_main, resume_step=start)
     if evaluator is None and config.eval.every:
       evaluator = MJXEvaluator(config, policy, workdir, writer)
@@ -476,7 +584,7 @@ def _train(config, workdir: str, stop: int, evaluator, guard) -> dict[str, Any]:
       if prev is not None:
         prev_step, prev_batch, prev_metrics = prev
         host = {k: float(v) for k, v in jax.device_get(prev_metrics).items()}
-        dump = os.path.join(workdir, f"nonfinite_batch_step{prev_step}_p{jax.process_index()}.npz")
+        dump = workdir / f"nonfinite_batch_step{prev_step}_p{jax.process_index()}.npz"
         trainer.check_finite(host, prev_step, prev_batch, batch_number=prev_step, dump_path=dump)
         window.append(host)
         bar.set_postfix(loss=f"{host['loss']:.4f}", refresh=False)
@@ -512,6 +620,7 @@ def _train(config, workdir: str, stop: int, evaluator, guard) -> dict[str, Any]:
           if step == start:
             with jax.transfer_guard("allow"):
               policy.check_obs({k: trainer.local_rows(batch[k]) for k in policy.obs_keys})
+              step_fn = _compile_everywhere(step_fn, state, batch, train_rng)
           state, metrics = step_fn(state, batch, train_rng)
           # The previous step's metrics are read while this one runs, so the device never waits.
           with jax.transfer_guard("allow"):
@@ -553,7 +662,7 @@ def _train(config, workdir: str, stop: int, evaluator, guard) -> dict[str, Any]:
     if step > start:
       with jax.transfer_guard("allow"):
         ckpt.save(step, state, config, norm_stats, metrics=last_logged)
-    where = os.path.join(ckpt.directory, str(step))
+    where = ckpt.directory / str(step)
     log.info(
       "stopped at step %d of %d (%s): %s%s",
       step,
@@ -625,9 +734,14 @@ def main(argv) -> None:
   flags_ = flags.FLAGS
   config = flags_.config
   if config.distributed:
-    # Before anything touches a device: coordinator and process id come from SLURM, the TPU VM
-    # metadata or JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID.
-    jax.distributed.initialize()
+    # Before anything touches a device: coordinator and process id come from launch/multihost.py
+    # (VDP_* variables), SLURM or the TPU VM metadata.
+    from vdp_jax import distributed  # pylint: disable=import-outside-toplevel
+
+    try:
+      distributed.initialize(heartbeat_timeout_s=config.distributed_heartbeat_s)
+    except ValueError as err:
+      cli.fail("vdp_jax.train", str(err), 2, error=err)
   try:
     validate_config(config)
   except ValueError as err:
@@ -641,7 +755,7 @@ def main(argv) -> None:
     with cli.quiet_missing_warp():
       from vdp_jax import envs  # noqa: F401  # pylint: disable=import-outside-toplevel,unused-import
   advice = "then rerun the same command: it resumes from the last finished checkpoint"
-  with cli.exit_on_disk_full("vdp_jax.train", where=os.path.abspath(flags_.workdir), advice=advice):
+  with cli.exit_on_disk_full("vdp_jax.train", where=os.fspath(as_path(flags_.workdir)), advice=advice):
     try:
       result = train(config, flags_.workdir, stop_at_step=flags_.stop_at_step)
     except checkpoint_lib.ResumeError as err:

@@ -15,6 +15,7 @@ offending batch (`NonFiniteLossError`) instead of training on garbage.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -49,16 +50,31 @@ class NonFiniteLossError(FloatingPointError):
   """The loss or gradient norm was NaN / inf; the message names the step and the batch."""
 
 
-def make_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
-  """Linear warmup from 0 to optim.lr over optim.warmup_steps, then cosine to lr * end_lr_ratio."""
+LR_SCALINGS = ("none", "linear", "sqrt")
+
+
+def peak_lr(config: ml_collections.ConfigDict) -> float:
+  """optim.lr scaled with batch_size relative to optim.lr_reference_batch (optim.lr_scaling)."""
   o = config.optim
+  rule = o.get("lr_scaling", "none")
+  if rule not in LR_SCALINGS:
+    raise ValueError(f"config.optim.lr_scaling: must be one of {LR_SCALINGS}, got {rule!r}")
+  ratio = float(config.batch_size) / float(o.get("lr_reference_batch", config.batch_size))
+  return float(o.lr) * {"none": 1.0, "linear": ratio, "sqrt": float(np.sqrt(ratio))}[rule]
+
+
+def make_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
+  """Linear warmup from 0 to the peak rate (`peak_lr`) over optim.warmup_steps, then cosine to
+  peak * end_lr_ratio."""
+  o = config.optim
+  peak = peak_lr(config)
   warmup = int(min(o.warmup_steps, max(config.total_steps - 1, 0)))
   return optax.warmup_cosine_decay_schedule(
     init_value=0.0,
-    peak_value=o.lr,
+    peak_value=peak,
     warmup_steps=warmup,
     decay_steps=max(int(config.total_steps), warmup + 1),
-    end_value=o.lr * o.end_lr_ratio,
+    end_value=peak * o.end_lr_ratio,
   )
 
 
@@ -131,6 +147,69 @@ def loss_and_grads(policy, params, batch: Mapping[str, jax.Array], rng: jax.Arra
   return jax.value_and_grad(policy.compute_loss, has_aux=True)(params, batch, rng)
 
 
+def _micro_batches(batch: Mapping[str, jax.Array], k: int, mesh) -> dict[str, jax.Array]:
+  """(B, ...) -> (k, B / k, ...): micro-batch i holds rows i, i + k, i + 2k, ..., so every device
+  keeps its own rows and contributes equally to each micro-batch (no data moves)."""
+  out = {}
+  for key, x in batch.items():
+    if x.shape[0] % k:
+      raise ValueError(f"grad_accum {k} does not divide batch[{key!r}]'s {x.shape[0]} rows")
+    y = jnp.swapaxes(x.reshape((x.shape[0] // k, k) + x.shape[1:]), 0, 1)
+    if mesh is not None:
+      spec = jax.sharding.PartitionSpec(None, sharding_lib.DATA_AXIS, *([None] * (x.ndim - 1)))
+      y = jax.lax.with_sharding_constraint(y, jax.sharding.NamedSharding(mesh, spec))
+    out[key] = y
+  return out
+
+
+def accumulated_loss_and_grads(policy, params, batch: Mapping[str, jax.Array], rng: jax.Array, k: int, mesh=None):
+  """`loss_and_grads` of the whole batch, computed over k micro-batches in a `lax.scan`.
+
+  Memory holds one micro-batch's activations. The objective's masked mean (sum over valid
+  action steps / their count) is re-weighted by each micro-batch's share of the valid steps, and
+  the auxiliary terms (means over samples) by 1 / k, so loss and gradient are the whole batch's
+  up to float rounding. The diffusion noise and steps of micro-batch i are drawn from
+  `fold_in(rng, i)`: a different draw than one big batch's, from the same distribution.
+  """
+  if k == 1:
+    return loss_and_grads(policy, params, batch, rng)
+  from vdp_jax.data import schema  # pylint: disable=import-outside-toplevel
+
+  micro = _micro_batches(batch, k, mesh)
+  mask = micro.get(schema.ACTION_PAD_MASK)
+  if mask is None:
+    shares = jnp.full((k,), 1.0 / k, jnp.float32)
+  else:
+    counts = jnp.sum(mask.reshape(k, -1).astype(jnp.float32), axis=1)  # (k,) valid steps each
+    shares = counts / jnp.maximum(jnp.sum(counts), 1.0)
+  objective_name = "bc_loss" if policy.method.objective == "regression" else "diffusion_loss"
+
+  def one(params, micro_batch, key, share):
+    loss, metrics = policy.compute_loss(params, micro_batch, key)
+    objective = metrics[objective_name]
+    return share * objective + (loss - objective) / k, metrics
+
+  grad_fn = jax.value_and_grad(one, has_aux=True)
+
+  def body(carry, xs):
+    loss_sum, grad_sum, metric_sum = carry
+    i, micro_batch, share = xs
+    (loss, metrics), grads = grad_fn(params, micro_batch, jax.random.fold_in(rng, i), share)
+    weights = {name: share if name == objective_name else 1.0 / k for name in metrics}
+    metric_sum = {name: metric_sum[name] + weights[name] * metrics[name] for name in metrics}
+    return (loss_sum + loss, jax.tree.map(jnp.add, grad_sum, grads), metric_sum), None
+
+  first = jax.tree.map(lambda x: x[0], micro)
+  _, metric_shapes = jax.eval_shape(policy.compute_loss, params, first, rng)
+  init = (
+    jnp.zeros((), jnp.float32),
+    jax.tree.map(jnp.zeros_like, params),
+    {name: jnp.zeros(m.shape, jnp.float32) for name, m in metric_shapes.items()},
+  )
+  (loss, grads, metrics), _ = jax.lax.scan(body, init, (jnp.arange(k), micro, shares))
+  return (loss, metrics), grads
+
+
 # What every update step reports besides its loss terms (the policy's compute_loss metrics).
 STEP_METRICS = ("loss", "grad_norm", "param_norm", "lr", "ema_decay")
 
@@ -149,10 +228,11 @@ def make_train_step(
   grad_norm (before clipping), param_norm, lr (of this update), ema_decay, finite (1 / 0).
   """
   power, max_decay = float(config.ema.power), float(config.ema.max_decay)
+  accum = int(config.get("grad_accum", 1))
 
   def step_fn(state: TrainState, batch, base_rng):
     rng = jax.random.fold_in(base_rng, state.step)  # a fresh key per step, same after resume
-    (loss, aux), grads = loss_and_grads(policy, state.params, batch, rng)
+    (loss, aux), grads = accumulated_loss_and_grads(policy, state.params, batch, rng, accum, mesh)
     grad_norm = optax.tree.norm(grads)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
@@ -214,7 +294,7 @@ def check_finite(
   step: int,
   batch: Mapping[str, Any],
   batch_number: int,
-  dump_path: str | None = None,
+  dump_path: "str | os.PathLike | None" = None,
 ) -> None:
   """Raises NonFiniteLossError if `metrics` (host values of one step) say the step was not finite.
 
@@ -229,7 +309,10 @@ def check_finite(
     return
   where = ""
   if dump_path:
-    np.savez(dump_path, **{k: local_rows(v) for k, v in batch.items()})
+    from vdp_jax.paths import as_path  # pylint: disable=import-outside-toplevel
+
+    with as_path(dump_path).open("wb") as f:
+      np.savez(f, **{k: local_rows(v) for k, v in batch.items()})
     where = f"; this host's rows saved to {dump_path}"
   raise NonFiniteLossError(
     f"non-finite training step {step}: loss {metrics['loss']}, grad_norm {metrics['grad_norm']}, "

@@ -15,6 +15,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from vdp_jax.paths import as_path
+
 # OpenVLA's LIBERO regeneration (regenerate_libero_dataset.py) threshold on |action[:6]|.
 NOOP_THRESHOLD = 1e-4
 
@@ -247,5 +249,5 @@ def load_json_attr(value: Any, where: str, key: str) -> Any:
 
 def default_dataset_name(dst) -> str:
   """A valid TFDS dataset name from the destination directory's basename."""
-  base = re.sub(r"[^a-z0-9_]", "_", os.path.basename(os.path.abspath(os.fspath(dst))).lower())
+  base = re.sub(r"[^a-z0-9_]", "_", as_path(dst).name.lower())
   return base if re.match(r"[a-z]", base) else f"ds_{base}"

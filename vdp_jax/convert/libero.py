@@ -32,6 +32,7 @@ import numpy as np
 from vdp_jax import geometry, workspaces
 from vdp_jax.convert import common
 from vdp_jax.data import rlds, schema
+from vdp_jax.paths import as_path
 
 # Dataset camera name -> (HDF5 obs key, MJCF camera name).
 CAMERAS = {"agentview": ("agentview_rgb", "agentview"), "wrist": ("eye_in_hand_rgb", "robot0_eye_in_hand")}
@@ -256,7 +257,7 @@ def iter_episodes(
             **common.rlds_flags(kept, True),
           },
           "episode_metadata": {
-            "file_path": os.path.abspath(path),
+            "file_path": os.fspath(as_path(path)),
             "success": True,
             "volume_bounds": np.asarray(bounds, np.float32),
             "episode_id": demo_name,

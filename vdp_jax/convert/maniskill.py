@@ -29,6 +29,7 @@ import numpy as np
 from vdp_jax import workspaces
 from vdp_jax.convert import common
 from vdp_jax.data import rlds, schema
+from vdp_jax.paths import as_path
 
 CONTROL_MODE = "pd_ee_delta_pose"
 # Instructions of common ManiSkill3 tasks (the demonstrations carry none).
@@ -186,7 +187,7 @@ def iter_episodes(
             **common.rlds_flags(num_steps, terminated),
           },
           "episode_metadata": {
-            "file_path": os.path.abspath(h5_path),
+            "file_path": os.fspath(as_path(h5_path)),
             "success": bool(success),
             "volume_bounds": np.asarray(bounds, np.float32),
             "episode_id": f"traj_{episode_id}",

@@ -325,10 +325,16 @@ class Loader:
         yield rows
       batch_number += 1
 
-  def _local_specs(self) -> Iterator[np.ndarray]:
+  @property
+  def local_rows(self) -> tuple[int, int]:
+    """[lo, hi): the rows of every global batch this process loads (process p of P: p * B / P on)."""
     lo = self.process_index * self.local_batch_size
+    return lo, lo + self.local_batch_size
+
+  def _local_specs(self) -> Iterator[np.ndarray]:
+    lo, hi = self.local_rows
     for rows in self._global_specs():
-      yield rows[lo : lo + self.local_batch_size]
+      yield rows[lo:hi]
 
   def _local_batches(self) -> Iterator[dict[str, np.ndarray]]:
     config = self.config

@@ -9,10 +9,11 @@ from typing import Any
 
 import numpy as np
 
+from vdp_jax.paths import as_path
+
 
 def write_report(report: dict[str, Any], path: str | os.PathLike) -> None:
-  with open(path, "w") as f:
-    json.dump(report, f, indent=2)
+  as_path(path).write_text(json.dumps(report, indent=2))
 
 
 def read_json(path: str | os.PathLike) -> Any:
@@ -27,22 +28,24 @@ def read_json(path: str | os.PathLike) -> Any:
 def write_json(path: str | os.PathLike, data: Any) -> None:
   """Written to a temporary file and renamed, so a crash leaves the old or the new file; the
   folder is made when missing, and values JSON does not know are written as their str()."""
-  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  tmp = f"{path}.tmp"
-  with open(tmp, "w", encoding="utf-8") as f:
-    json.dump(data, f, indent=1, default=str)
-  os.replace(tmp, path)
+  path = as_path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.parent / f"{path.name}.tmp"
+  tmp.write_text(json.dumps(data, indent=1, default=str), encoding="utf-8")
+  tmp.replace(path)
 
 
 def write_video(frames: np.ndarray, path: str | os.PathLike, fps: int = 20) -> None:
-  """frames (steps, V, H, W, 3) uint8 -> one animation with the V episodes side by side."""
+  """frames (steps, V, H, W, 3) uint8 -> one GIF animation with the V episodes side by side."""
   import imageio.v2 as imageio  # pylint: disable=import-outside-toplevel
 
   frames = np.asarray(frames)
   if frames.ndim != 5 or frames.shape[-1] != 3:
     raise ValueError(f"write_video: frames must be (steps, V, H, W, 3), got {frames.shape}")
   tiled = np.concatenate(list(np.moveaxis(frames, 1, 0)), axis=2)  # (steps, H, V*W, 3)
-  imageio.mimsave(path, list(tiled.astype(np.uint8)), duration=1.0 / fps, loop=0)
+  path = as_path(path)
+  with path.open("wb") as f:  # through epath, so a workdir on an object store works too
+    imageio.mimsave(f, list(tiled.astype(np.uint8)), format="GIF", duration=1.0 / fps, loop=0)
 
 
 def write_plot(reports: Sequence[dict[str, Any]], path: str | os.PathLike) -> None:

@@ -16,6 +16,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 from vdp_jax.eval import artifacts, stats
+from vdp_jax.paths import as_path
 
 if TYPE_CHECKING:
   from vdp_jax.experiments.compare import Method
@@ -60,11 +61,13 @@ def _pyplot():
   return plt
 
 
-def save_figure(fig, path: str) -> None:
+def save_figure(fig, path: str | os.PathLike) -> None:
   """`fig` as a PNG at `path` (its folder made when missing); the figure is closed."""
   plt = _pyplot()
-  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  fig.savefig(path, dpi=120)
+  path = as_path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  with path.open("wb") as f:
+    fig.savefig(f, dpi=120, format="png")
   plt.close(fig)
 
 
@@ -359,9 +362,8 @@ def write_compare_outputs(
   pairs = stats.paired_comparisons(records, names, tasks)
   funnel = stats.stage_funnel(records, names, tasks)
   table = compare_markdown(summary, methods, tasks, seeds, episodes, pairs, funnel)
-  os.makedirs(workdir, exist_ok=True)
-  with open(os.path.join(workdir, f"{name}.md"), "w", encoding="utf-8") as f:
-    f.write(table)
+  as_path(workdir).mkdir(parents=True, exist_ok=True)
+  (as_path(workdir) / f"{name}.md").write_text(table, encoding="utf-8")
   if plot:
     save_figure(compare_figure(summary, methods, tasks), os.path.join(workdir, f"{name}.png"))
     stages = stage_figure(summary, methods, tasks)
@@ -669,9 +671,8 @@ def write_robustness_outputs(
     + dose_markdown(summary["dose"], methods, tasks)
     + instruction_markdown(summary["by_instruction"], methods, tasks)
   )
-  os.makedirs(workdir, exist_ok=True)
-  with open(os.path.join(workdir, f"{name}.md"), "w", encoding="utf-8") as f:
-    f.write(table)
+  as_path(workdir).mkdir(parents=True, exist_ok=True)
+  (as_path(workdir) / f"{name}.md").write_text(table, encoding="utf-8")
   artifacts.write_json(
     os.path.join(workdir, f"{name}.json"),
     {

@@ -6,13 +6,14 @@ training without one (config.eval.every = 0, or LIBERO data) does not need the s
 
 from __future__ import annotations
 
-import os
 import time
 
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
+
+from vdp_jax.paths import as_path
 
 
 class MJXEvaluator:
@@ -77,23 +78,24 @@ class MJXEvaluator:
     t0 = time.perf_counter()
     results = self._run(params, self.text)
     report = self._rollout.summarize(self.env, results, self.eval_config, f"volumedp_step{step}")
-    out = os.path.join(self.workdir, "eval", f"step_{step}")
+    out = as_path(self.workdir) / "eval" / f"step_{step}"
     metrics = {
       f"eval/{self.task}/success_rate": float(report["success_rate"]),
       f"eval/{self.task}/mean_length": float(report["mean_length"]),
       f"eval/{self.task}/seconds": time.perf_counter() - t0,
     }
     if jax.process_index() == 0:
-      os.makedirs(out, exist_ok=True)
-      artifacts.write_report(report, os.path.join(out, f"{self.task}.json"))
+      out.mkdir(parents=True, exist_ok=True)
+      artifacts.write_report(report, out / f"{self.task}.json")
       frames = np.asarray(jax.device_get(results["frames"]))[:, : max(1, self.videos)]
       if self.videos:
-        artifacts.write_video(frames, os.path.join(out, f"{self.task}.gif"))
+        artifacts.write_video(frames, out / f"{self.task}.gif")
       picture = self.token_picture(params, results)
       if picture is not None:
         from PIL import Image  # pylint: disable=import-outside-toplevel
 
-        Image.fromarray(picture).save(os.path.join(out, "token_weights.png"))
+        with (out / "token_weights.png").open("wb") as f:
+          Image.fromarray(picture).save(f, format="PNG")
         self.writer.image(step, f"eval/{self.task}/token_weights", picture)
       self.writer.image(step, f"eval/{self.task}/first_frame", frames[0, 0])
     return metrics

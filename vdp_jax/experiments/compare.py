@@ -25,6 +25,7 @@ from typing import Any
 from vdp_jax.eval import artifacts, report
 from vdp_jax.experiments import sweep
 from vdp_jax.experiments.runner import Runner, load_config_module, raise_if_stopped, subprocess_runner
+from vdp_jax.paths import as_path
 
 CONFIG_FILE = "configs/mjx.py"
 mjx_configs = load_config_module(CONFIG_FILE)
@@ -448,7 +449,7 @@ def run_point(point: dict[str, Any], runner: Runner, log: Callable[[str], None] 
   """Trains (unless its final checkpoint exists) and evaluates (unless its report exists) one run;
   writes compare_result.json; returns its record."""
   directory = point["run_dir"]
-  os.makedirs(directory, exist_ok=True)
+  as_path(directory).mkdir(parents=True, exist_ok=True)
   artifacts.write_json(
     os.path.join(directory, "compare_point.json"), {k: v for k, v in point.items() if k != "report"}
   )
@@ -513,7 +514,7 @@ def run_local(
   Returns the records of every run of the plan."""
   runner = runner or subprocess_runner()
   check_existing_points(plan)
-  os.makedirs(plan.workdir, exist_ok=True)
+  as_path(plan.workdir).mkdir(parents=True, exist_ok=True)
   mine = shard_points(plan, shard)
   index = 0
   for task in plan.tasks:

@@ -18,6 +18,8 @@ from collections.abc import Callable, Iterator
 from types import ModuleType
 from typing import Any
 
+from vdp_jax.paths import as_path
+
 # The repository root (vdp_jax is installed in editable mode): children run from here, so the
 # relative config paths of their commands (configs/mjx.py) resolve.
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -54,8 +56,10 @@ def subprocess_runner(jax_cache: str = "") -> Runner:
     env["JAX_COMPILATION_CACHE_DIR"] = jax_cache
 
   def run(argv: list[str], log_path: str) -> int:
-    os.makedirs(os.path.dirname(log_path), exist_ok=True)
-    with open(log_path, "a", encoding="utf-8") as log:
+    # The child's output streams into a local log file (an object store takes whole files only).
+    log_file = as_path(log_path)
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    with log_file.open("a", encoding="utf-8") as log:
       log.write(f"$ {shlex.join(argv)}\n")
       log.flush()
       proc = subprocess.Popen(argv, cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)

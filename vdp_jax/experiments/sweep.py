@@ -1,7 +1,9 @@
-"""Grid sweeps of config overrides: the grid, learning-rate scaling, train commands, local runs.
+"""Grid sweeps of config overrides: the grid, learning-rate scaling, train commands, local runs,
+SLURM job arrays, and the summary of finished runs.
 
 Each axis is `field=[v1, v2, ...]`; several axes make the cartesian product, one training
 workdir per point. `scaled_lr` rescales optim.lr with the batch size (linear or square root).
+Workdirs are epath paths, so a sweep can live on an object store (gs://bucket/sweep).
 The command line is launch/sweep.py.
 """
 
@@ -17,10 +19,11 @@ import shlex
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from vdp_jax.experiments import runner
+from vdp_jax.paths import PathLike, as_path, is_uri
 
 
 def parse_sweep(specs: Sequence[str]) -> list[tuple[str, list[Any]]]:
@@ -96,7 +99,7 @@ def config_defaults(config: str) -> tuple[float, int]:
 
 def build_runs(
   config: str,
-  workdir: str,
+  workdir: PathLike,
   axes,
   sets: dict[str, Any],
   scale: str,
@@ -115,7 +118,7 @@ def build_runs(
         )
       overrides["optim.lr"] = scaled_lr(base_lr, base_batch, int(point["batch_size"]), scale)
     name = run_name(point)
-    run_dir = os.path.join(workdir, name)
+    run_dir = os.fspath(as_path(workdir) / name)
     argv = [sys.executable, "-m", "vdp_jax.train", f"--config={config}", f"--workdir={run_dir}"]
     argv += [f"--config.{k}={format_value(v)}" for k, v in overrides.items()] + list(extra)
     runs.append({"name": name, "workdir": run_dir, "overrides": overrides, "argv": argv})
@@ -133,41 +136,49 @@ def run_local(runs: list[dict[str, Any]], log: Callable[[str], None] = _print_no
   for index, run in enumerate(runs):
     log(f"[{index + 1}/{len(runs)}] {run['name']}: {shlex.join(run['argv'][1:])}")
     t0 = time.time()
-    os.makedirs(run["workdir"], exist_ok=True)
-    with open(os.path.join(run["workdir"], "train.log"), "a", encoding="utf-8") as out:
+    run_dir = as_path(run["workdir"])
+    run_dir.mkdir(parents=True, exist_ok=True)
+    train_log = run_dir / "train.log"
+    if is_uri(run_dir):  # an object store takes whole files, not a stream: written at the end
       proc = subprocess.run(
-        run["argv"], cwd=runner.REPO_ROOT, stdout=out, stderr=subprocess.STDOUT, check=False
+        run["argv"], cwd=runner.REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, check=False
       )
+      before = train_log.read_bytes() if train_log.exists() else b""
+      train_log.write_bytes(before + proc.stdout)
+    else:
+      with train_log.open("a", encoding="utf-8") as out:
+        proc = subprocess.run(
+          run["argv"], cwd=runner.REPO_ROOT, stdout=out, stderr=subprocess.STDOUT, check=False
+        )
     run["seconds"] = round(time.time() - t0, 1)
     run["status"] = "done" if proc.returncode == 0 else f"failed (rc {proc.returncode}; see train.log)"
     failed += proc.returncode != 0
   return failed
 
 
-def last_metrics(run_dir: str) -> dict[str, float]:
+def last_metrics(run_dir: PathLike) -> dict[str, float]:
   """The last value of every metric in <run_dir>/metrics.jsonl (empty if none)."""
-  path = os.path.join(run_dir, "metrics.jsonl")
+  path = as_path(run_dir) / "metrics.jsonl"
   out: dict[str, float] = {}
-  if not os.path.exists(path):
+  if not path.exists():
     return out
-  with open(path, encoding="utf-8") as f:
-    for line in f:
-      line = line.strip()
-      if line:
-        try:
-          out.update(json.loads(line))
-        except json.JSONDecodeError:
-          continue  # a line cut by a killed run
+  for line in path.read_text(encoding="utf-8").splitlines():
+    line = line.strip()
+    if line:
+      try:
+        out.update(json.loads(line))
+      except json.JSONDecodeError:
+        continue  # a line cut by a killed run
   return out
 
 
-def summary_rows(workdir: str, runs: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
-  """One row per run directory under `workdir` (or per given run): name, status, metrics."""
+def summary_rows(workdir: PathLike, runs: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+  """One row per run directory under `workdir` (or per given run): name, status, metrics.
+
+  `workdir` is any path epath reads: a str, a pathlib / epath path, a gs:// URI."""
   if runs is None:
     runs = [
-      {"name": d, "workdir": os.path.join(workdir, d)}
-      for d in sorted(os.listdir(workdir))
-      if os.path.isdir(os.path.join(workdir, d))
+      {"name": d.name, "workdir": d} for d in sorted(as_path(workdir).iterdir(), key=lambda p: p.name) if d.is_dir()
     ]
   rows = []
   for run in runs:
@@ -181,3 +192,65 @@ def summary_rows(workdir: str, runs: list[dict[str, Any]] | None = None) -> list
       }
     )
   return rows
+
+
+# ----------------------------------------------------------------------------- SLURM job arrays
+# Each array task is one grid point, trained by the multi-process launcher's task mode, so a
+# point may span several GPUs or nodes (the #SBATCH resources are per array task).
+SBATCH_DEFAULTS = {
+  "job-name": "vdp_sweep",
+  "nodes": "1",
+  "ntasks-per-node": "8",
+  "gpus-per-task": "1",
+  "cpus-per-task": "12",
+  "mem": "0",
+  "time": "48:00:00",
+  "signal": "TERM@300",
+  "requeue": None,
+}
+
+
+def slurm_array_script(
+  runs: Sequence[Mapping[str, Any]],
+  workdir: PathLike,
+  sbatch: Mapping[str, str | None] | None = None,
+  python: str = "python",
+  max_parallel: int | None = None,
+) -> str:
+  """A bash script for `sbatch`: a job array whose task i trains runs[i].
+
+  Args:
+    runs: from `build_runs` (their argv[0], this machine's python, becomes `python`, the
+      cluster's, found on the PATH of the job).
+    workdir: the sweep's directory; the array's SLURM logs go to <workdir>/slurm-<job>_<task>.out.
+    sbatch: #SBATCH options over SBATCH_DEFAULTS (value None: a flag without a value).
+    python: the cluster's interpreter.
+    max_parallel: at most this many array tasks at once (`--array=0-N%K`).
+  """
+  if not runs:
+    raise ValueError("slurm_array_script: no runs")
+  options = {**SBATCH_DEFAULTS, **dict(sbatch or {})}
+  last = len(runs) - 1
+  options["array"] = f"0-{last}" + (f"%{max_parallel}" if max_parallel else "")
+  options.setdefault("output", os.fspath(as_path(workdir) / "slurm-%A_%a.out"))
+  header = [f"#SBATCH --{k}" + ("" if v is None else f"={v}") for k, v in options.items()]
+  commands = [shlex.join([python, *run["argv"][1:]]) for run in runs]
+  names = [run["name"] for run in runs]
+  lines = [
+    "#!/usr/bin/env bash",
+    f"# {len(runs)} runs of a vdp_jax sweep, one per array task: sbatch this file.",
+    *header,
+    "set -euo pipefail",
+    f"cd {shlex.quote(runner.REPO_ROOT)}",
+    "if [ -f .venv/bin/activate ]; then source .venv/bin/activate; fi",
+    "RUNS=(",
+    *[f"  {shlex.quote(c)}  # {i}: {n}" for i, (c, n) in enumerate(zip(commands, names))],
+    ")",
+    'task="${SLURM_ARRAY_TASK_ID:?not a SLURM array task}"',
+    f'if [ "$task" -gt {last} ]; then echo "array task $task: the sweep has {len(runs)} runs" >&2; exit 2; fi',
+    'eval "set -- ${RUNS[$task]}"',
+    'echo "sweep task $task: $*"',
+    'srun --kill-on-bad-exit=1 python launch/multihost.py --task -- "$@"',
+    "",
+  ]
+  return "\n".join(lines)

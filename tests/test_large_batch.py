@@ -64,12 +64,16 @@ def test_accumulated_step_equals_one_big_batch():
   state_four, metrics_four = _step(four, policy, batch)
   for name in ("loss", "bc_loss", "aux_loss", "grad_norm"):
     np.testing.assert_allclose(float(metrics_four[name]), float(metrics_one[name]), rtol=1e-5, err_msg=name)
-  # Adam's first update is about lr * sign(g): 1% of lr bounds what rounding of a near-zero
-  # gradient entry can move.
-  for (path, a), (_, b) in zip(
-    jax.tree_util.tree_flatten_with_path(state_four.params)[0], jax.tree_util.tree_flatten_with_path(state_one.params)[0]
-  ):
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-2 * one.optim.lr, err_msg=str(path))
+  # Adam's first update is about lr * sign(g), also for a gradient that is pure rounding noise (an
+  # attention key's bias, which softmax ignores): single entries may differ by up to 2 lr, while
+  # over all parameters the difference must be far below lr.
+  pairs = list(
+    zip(jax.tree_util.tree_flatten_with_path(state_four.params)[0], jax.tree_util.tree_flatten_with_path(state_one.params)[0])
+  )
+  for (path, a), (_, b) in pairs:
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=2 * one.optim.lr, err_msg=str(path))
+  diff = np.concatenate([np.ravel(np.asarray(a) - np.asarray(b)) for (_, a), (_, b) in pairs])
+  assert float(np.sqrt(np.mean(np.square(diff, dtype=np.float64)))) < 1e-2 * one.optim.lr
   # The gradients themselves, entry by entry.
   params = policy.init(jax.random.key(0))
   jbatch = {k: jnp.asarray(v) for k, v in batch.items()}

@@ -209,9 +209,9 @@ def test_best_metric_must_be_one_the_run_logs(micro):
 
 
 def test_init_from_loads_the_source_ema_weights_reinitialises_the_new_head_and_keeps_its_own_stats(micro, tmp_path):
-  """Fine-tuning: a VolumeDP run's EMA weights start a DiT-Block Policy run on other data (backbone
-  and decoder are shared, the image-token encoder is new); a changed decoder width is refused by
-  name. Workdirs are epath and pathlib paths, not str."""
+  """Fine-tuning: a VolumeDP run's EMA weights start a DiT-Block Policy run on other data (the
+  decoder and text token are shared, the image-token encoder is new); a changed decoder width is
+  refused by name. Workdirs are epath and pathlib paths, not str."""
   other = tu.write_dataset(str(tmp_path), num_episodes=5, num_steps=12)
   proc = tu.run_python(
     f"""
@@ -271,8 +271,8 @@ def test_init_from_loads_the_source_ema_weights_reinitialises_the_new_head_and_k
   report = json.loads(proc.stdout.strip().splitlines()[-1])
   assert report["method"] == "dit_block_policy"
   assert any(name.startswith("['decoder']") for name in report["same"]), report
-  assert any(name.startswith("['backbone']") for name in report["same"]), report
-  assert report["fresh"], report
+  assert any(name.startswith("['text_token']") for name in report["same"]), report
+  assert any(name.startswith("['image_encoders_0']") for name in report["fresh"]), report
   log = report["log"][0]
   assert "(EMA weights)" in log and f"{len(report['fresh'])} re-initialised" in log, log
   for name in report["fresh"]:  # every parameter not taken from the source is listed, as new

@@ -175,7 +175,9 @@ def run_local(
   if first_failure is None:
     return 0
   index, code = first_failure
-  print(f"multihost: the run failed: process {index} {describe_exit(code)} first", file=sys.stderr, flush=True)
+  print(
+    f"multihost: the run failed: process {index} {describe_exit(code)} first", file=sys.stderr, flush=True
+  )
   return 128 - code if code < 0 else code
 
 

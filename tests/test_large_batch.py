@@ -68,17 +68,24 @@ def test_accumulated_step_equals_one_big_batch():
   # attention key's bias, which softmax ignores): single entries may differ by up to 2 lr, while
   # over all parameters the difference must be far below lr.
   pairs = list(
-    zip(jax.tree_util.tree_flatten_with_path(state_four.params)[0], jax.tree_util.tree_flatten_with_path(state_one.params)[0])
+    zip(
+      jax.tree_util.tree_flatten_with_path(state_four.params)[0],
+      jax.tree_util.tree_flatten_with_path(state_one.params)[0],
+    )
   )
   for (path, a), (_, b) in pairs:
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=2 * one.optim.lr, err_msg=str(path))
+    np.testing.assert_allclose(
+      np.asarray(a), np.asarray(b), rtol=1e-5, atol=2 * one.optim.lr, err_msg=str(path)
+    )
   diff = np.concatenate([np.ravel(np.asarray(a) - np.asarray(b)) for (_, a), (_, b) in pairs])
   assert float(np.sqrt(np.mean(np.square(diff, dtype=np.float64)))) < 1e-2 * one.optim.lr
   # The gradients themselves, entry by entry.
   params = policy.init(jax.random.key(0))
   jbatch = {k: jnp.asarray(v) for k, v in batch.items()}
   grads_one = jax.jit(lambda p: trainer.loss_and_grads(policy, p, jbatch, jax.random.key(1))[1])(params)
-  grads_four = jax.jit(lambda p: trainer.accumulated_loss_and_grads(policy, p, jbatch, jax.random.key(1), 4)[1])(params)
+  grads_four = jax.jit(
+    lambda p: trainer.accumulated_loss_and_grads(policy, p, jbatch, jax.random.key(1), 4)[1]
+  )(params)
   scale = float(metrics_one["grad_norm"])
   assert scale > 0
   for (path, a), (_, b) in zip(
@@ -112,7 +119,8 @@ def test_accumulated_diffusion_loss_is_the_mean_of_its_micro_batches():
 
 
 @pytest.mark.parametrize(
-  "rule, batch, expected", [("none", 256, 1e-4), ("linear", 256, 4e-4), ("sqrt", 256, 2e-4), ("sqrt", 16, 5e-5)]
+  "rule, batch, expected",
+  [("none", 256, 1e-4), ("linear", 256, 4e-4), ("sqrt", 256, 2e-4), ("sqrt", 16, 5e-5)],
 )
 def test_learning_rate_scales_with_the_batch(rule, batch, expected):
   config = _micro_train_config("bc", batch=batch)

@@ -68,20 +68,30 @@ def test_readme_convert_then_train_with_configs_libero_then_serve(tmp_path):
 
   def run(argv):
     proc = subprocess.run(
-      [sys.executable, *argv[1:]], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900, check=False
+      [sys.executable, *argv[1:]],
+      cwd=tmp_path,
+      env=env,
+      capture_output=True,
+      text=True,
+      timeout=900,
+      check=False,
     )
-    assert proc.returncode == 0, f"{argv[:4]} (rc {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
+    assert proc.returncode == 0, (
+      f"{argv[:4]} (rc {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
+    )
     return proc
 
   converted = run(convert + ["--no_progress"])
   assert "2/2 episodes written" in converted.stdout, converted.stdout
   trained = run(train + SMALL)
-  assert "configs/libero.py: no suite given, training libero_spatial" in trained.stderr, trained.stderr[-3000:]
+  assert "configs/libero.py: no suite given, training libero_spatial" in trained.stderr, trained.stderr[
+    -3000:
+  ]
   assert sorted(os.listdir(tmp_path / workdir / "checkpoints")) == ["2"]
 
-  from vdp_jax import checkpoint  # pylint: disable=import-outside-toplevel
-
   import jax  # pylint: disable=import-outside-toplevel
+
+  from vdp_jax import checkpoint  # pylint: disable=import-outside-toplevel
 
   policy, params, config = checkpoint.load_policy(tmp_path / workdir / "checkpoints")
   assert config.name == "libero_spatial" and list(config.data.cameras) == ["agentview"]

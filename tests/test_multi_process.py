@@ -50,13 +50,13 @@ def micro(tmp_path_factory):
   # srun: drop its options, start the job step's tasks as 2 local processes with SLURM's variables.
   _executable(
     bin_dir / "srun",
-    "#!/usr/bin/env bash\nwhile [[ \"$1\" == --* ]]; do shift; done\n"
+    '#!/usr/bin/env bash\nwhile [[ "$1" == --* ]]; do shift; done\n'
     f'exec {launcher} --processes=2 --devices_per_process=2 --emulate=slurm --as_is -- "$@"\n',
   )
   # gcloud compute tpus tpu-vm ssh NAME --worker=all --command=CMD: CMD on 2 local "workers".
   _executable(
     bin_dir / "gcloud",
-    "#!/usr/bin/env bash\nfor a in \"$@\"; do case \"$a\" in --command=*) cmd=\"${a#--command=}\";; esac; done\n"
+    '#!/usr/bin/env bash\nfor a in "$@"; do case "$a" in --command=*) cmd="${a#--command=}";; esac; done\n'
     f'exec {launcher} --processes=2 --devices_per_process=2 --as_is -- bash -c "$cmd"\n',
   )
   # The TPU VM template runs from ~/vdp_jax with its .venv: a home holding this checkout's package.
@@ -111,10 +111,15 @@ def test_two_processes_train_resume_and_match_one_process(micro, reference):
   # Steps 1-2: the SLURM template, srun emulated.
   slurm_env = {**micro["env"], "SLURM_SUBMIT_DIR": ROOT}
   train = ["python", "-m", "vdp_jax.train", f"--config={micro['config']}", f"--workdir={workdir}"]
-  out = _run(["bash", os.path.join(ROOT, "launch", "slurm.sbatch"), *train, *_overrides(["--stop_at_step=2"])], slurm_env)
+  out = _run(
+    ["bash", os.path.join(ROOT, "launch", "slurm.sbatch"), *train, *_overrides(["--stop_at_step=2"])],
+    slurm_env,
+  )
   assert "scheduler-detected" in out, out[-3000:]  # jax found the cluster through SLURM's variables
   for p, rows in ((0, "[0, 2)"), (1, "[2, 4)")):
-    assert f"[p{p}]" in out and f"process {p} of 2 loads rows {rows} of each global batch of {BATCH}" in out, out[-3000:]
+    assert (
+      f"[p{p}]" in out and f"process {p} of 2 loads rows {rows} of each global batch of {BATCH}" in out
+    ), out[-3000:]
   steps = sorted(os.listdir(os.path.join(workdir, "checkpoints")))
   assert steps == ["2"], steps  # one checkpoint, written together by both processes
   assert os.path.exists(os.path.join(workdir, "checkpoints", "2", "_CHECKPOINT_METADATA"))

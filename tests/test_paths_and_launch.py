@@ -19,7 +19,10 @@ multihost = scripts.load("multihost")
 def test_as_path_keeps_uris_and_makes_local_paths_absolute(tmp_path, monkeypatch):
   monkeypatch.chdir(tmp_path)
   assert os.fspath(paths.as_path("gs://bucket/runs/a")) == "gs://bucket/runs/a"
-  assert os.fspath(paths.as_path(epath.Path("gs://bucket/runs/a")) / "checkpoints") == "gs://bucket/runs/a/checkpoints"
+  assert (
+    os.fspath(paths.as_path(epath.Path("gs://bucket/runs/a")) / "checkpoints")
+    == "gs://bucket/runs/a/checkpoints"
+  )
   assert paths.as_path("runs/a") == epath.Path(tmp_path / "runs" / "a")
   assert paths.as_path(pathlib.Path("runs/a")) == epath.Path(tmp_path / "runs" / "a")
   assert paths.is_uri("s3://b/k") and not paths.is_uri(tmp_path)
@@ -54,12 +57,19 @@ def test_explicit_cluster_needs_all_three_variables():
 def test_launcher_adds_the_distributed_flag_once_and_sets_each_process_place():
   command = ["python", "-m", "vdp_jax.train", "--workdir=w"]
   assert multihost.task_command(command) == command + ["--config.distributed=True"]
-  assert multihost.task_command(command + ["--config.distributed=True"]) == command + ["--config.distributed=True"]
-  env = multihost.process_env({"XLA_FLAGS": "--xla_foo=1 --xla_force_host_platform_device_count=8"}, 1, 2, 4321, 2, "none")
+  assert multihost.task_command(command + ["--config.distributed=True"]) == command + [
+    "--config.distributed=True"
+  ]
+  env = multihost.process_env(
+    {"XLA_FLAGS": "--xla_foo=1 --xla_force_host_platform_device_count=8"}, 1, 2, 4321, 2, "none"
+  )
   assert env["VDP_COORDINATOR_ADDRESS"] == "127.0.0.1:4321" and env["VDP_PROCESS_ID"] == "1"
   assert env["XLA_FLAGS"] == "--xla_foo=1 --xla_force_host_platform_device_count=2"
   slurm = multihost.process_env({}, 0, 2, 4321, 2, "slurm")
   assert "VDP_COORDINATOR_ADDRESS" not in slurm
   assert (slurm["SLURM_PROCID"], slurm["SLURM_NTASKS"], slurm["JAX_COORDINATOR_PORT"]) == ("0", "2", "4321")
   assert slurm["JAX_LOCAL_DEVICE_IDS"] == "0,1"
-  assert multihost.describe_exit(-9) == "was killed by SIGKILL" and multihost.describe_exit(3) == "exited with status 3"
+  assert (
+    multihost.describe_exit(-9) == "was killed by SIGKILL"
+    and multihost.describe_exit(3) == "exited with status 3"
+  )

@@ -208,7 +208,9 @@ def test_best_metric_must_be_one_the_run_logs(micro):
   assert "train/bc_loss" in names and "train/diffusion_loss" not in names
 
 
-def test_init_from_loads_the_source_ema_weights_reinitialises_the_new_head_and_keeps_its_own_stats(micro, tmp_path):
+def test_init_from_loads_the_source_ema_weights_reinitialises_the_new_head_and_keeps_its_own_stats(
+  micro, tmp_path
+):
   """Fine-tuning: a VolumeDP run's EMA weights start a DiT-Block Policy run on other data (the
   decoder and text token are shared, the image-token encoder is new); a changed decoder width is
   refused by name. Workdirs are epath and pathlib paths, not str."""
@@ -278,4 +280,6 @@ def test_init_from_loads_the_source_ema_weights_reinitialises_the_new_head_and_k
   for name in report["fresh"]:  # every parameter not taken from the source is listed, as new
     assert f"re-initialised: {name} (absent -> " in log, (name, log)
   assert report["own_stats"] and not report["source_stats"], report
-  assert "config.init_from: parameter" in report["refused"] and "decoder.width: 32 -> 64" in report["refused"], report
+  assert (
+    "config.init_from: parameter" in report["refused"] and "decoder.width: 32 -> 64" in report["refused"]
+  ), report

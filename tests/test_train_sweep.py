@@ -184,8 +184,14 @@ def test_slurm_mode_writes_a_job_array_whose_task_index_picks_the_run(tmp_path):
     assert argv[5:8] == ["python", "-m", "vdp_jax.train"], argv
     assert f"--workdir={workdir}/seed={task}" in argv and f"--config.seed={task}" in argv, argv
   beyond = subprocess.run(
-    ["bash", str(workdir / "sweep.sbatch")], env={**env, "SLURM_ARRAY_TASK_ID": "3"}, capture_output=True, text=True
+    ["bash", str(workdir / "sweep.sbatch")],
+    env={**env, "SLURM_ARRAY_TASK_ID": "3"},
+    capture_output=True,
+    text=True,
+    check=False,
   )
   assert beyond.returncode == 2 and "the sweep has 3 runs" in beyond.stderr
-  outside = subprocess.run(["bash", str(workdir / "sweep.sbatch")], env=env, capture_output=True, text=True)
+  outside = subprocess.run(
+    ["bash", str(workdir / "sweep.sbatch")], env=env, capture_output=True, text=True, check=False
+  )
   assert outside.returncode != 0 and "not a SLURM array task" in outside.stderr

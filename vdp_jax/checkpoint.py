@@ -458,7 +458,9 @@ class WorkdirLock:
     import fcntl  # pylint: disable=import-outside-toplevel
 
     if is_uri(self.workdir):
-      log.warning("workdir %s is an object store, which has no file locks: start one trainer there only", self.workdir)
+      log.warning(
+        "workdir %s is an object store, which has no file locks: start one trainer there only", self.workdir
+      )
       return self
 
     while True:

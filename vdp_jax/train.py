@@ -245,7 +245,7 @@ class MetricWriter:
       self._rows = self.path.read_text(encoding="utf-8").splitlines(True) if self.path.exists() else []
     else:
       # Open for the whole run (closed in close()), flushed after every write.
-      self.jsonl = self.path.open("a", encoding="utf-8")  # noqa: SIM115
+      self.jsonl = self.path.open("a", encoding="utf-8")
     try:
       from tensorboardX import SummaryWriter  # pylint: disable=import-outside-toplevel
 

@@ -162,7 +162,9 @@ def _micro_batches(batch: Mapping[str, jax.Array], k: int, mesh) -> dict[str, ja
   return out
 
 
-def accumulated_loss_and_grads(policy, params, batch: Mapping[str, jax.Array], rng: jax.Array, k: int, mesh=None):
+def accumulated_loss_and_grads(
+  policy, params, batch: Mapping[str, jax.Array], rng: jax.Array, k: int, mesh=None
+):
   """`loss_and_grads` of the whole batch, computed over k micro-batches in a `lax.scan`.
 
   Memory holds one micro-batch's activations. The objective's masked mean (sum over valid
@@ -294,7 +296,7 @@ def check_finite(
   step: int,
   batch: Mapping[str, Any],
   batch_number: int,
-  dump_path: "str | os.PathLike | None" = None,
+  dump_path: str | os.PathLike | None = None,
 ) -> None:
   """Raises NonFiniteLossError if `metrics` (host values of one step) say the step was not finite.
 

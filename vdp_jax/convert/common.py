@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import re
 import xml.etree.ElementTree as ElementTree
 from typing import Any, Sequence

@@ -178,7 +178,9 @@ def summary_rows(workdir: PathLike, runs: list[dict[str, Any]] | None = None) ->
   `workdir` is any path epath reads: a str, a pathlib / epath path, a gs:// URI."""
   if runs is None:
     runs = [
-      {"name": d.name, "workdir": d} for d in sorted(as_path(workdir).iterdir(), key=lambda p: p.name) if d.is_dir()
+      {"name": d.name, "workdir": d}
+      for d in sorted(as_path(workdir).iterdir(), key=lambda p: p.name)
+      if d.is_dir()
     ]
   rows = []
   for run in runs:

@@ -10,7 +10,9 @@ the batch is split over the `data` axis, and since the loss is the mean over the
 batch, its gradient is already the average of the per-device gradients (XLA inserts the
 all-reduce that `pmap` + `lax.pmean` used to spell out). A step whose loss or gradient is not
 finite leaves the state unchanged and reports `finite = False`, so the host can stop with the
-offending batch (`NonFiniteLossError`) instead of training on garbage.
+offending batch (`NonFiniteLossError`) instead of training on garbage. With `config.grad_accum`
+= k the step sums the gradients of k micro-batches in a `lax.scan` (`accumulated_loss_and_grads`)
+before its one update; `config.optim.lr_scaling` ties the peak rate to the batch (`peak_lr`).
 """
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ import test_train_utils as tu
 
 ROOT = tu.ROOT
 BATCH = 4
-HEARTBEAT_S = 5  # the killed run's survivors must notice within this (plus the launcher's report)
+HEARTBEAT_S = 10  # the killed run's survivors must notice within this (plus the launcher's report)
 
 
 def _executable(path, text: str) -> str:
@@ -149,8 +149,7 @@ def test_two_processes_train_resume_and_match_one_process(micro, reference):
     assert rms < 1e-2 * lr, f"parameters (ema={use_ema}) differ by {rms:.3g} RMS"
 
 
-def test_a_killed_process_stops_the_run_with_an_error_naming_it(micro, reference):  # pylint: disable=unused-argument
-  # `reference` first: its compile fills the cache this run's processes read.
+def test_a_killed_process_stops_the_run_with_an_error_naming_it(micro):
   workdir = str(micro["base"] / "killed")
   command = [
     sys.executable,
@@ -163,7 +162,13 @@ def test_a_killed_process_stops_the_run_with_an_error_naming_it(micro, reference
     f"--config.distributed_heartbeat_s={HEARTBEAT_S}",
   ]
   proc = subprocess.Popen(
-    command, cwd=ROOT, env=micro["env"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    command,
+    cwd=ROOT,
+    env=micro["env"],
+    stdout=subprocess.PIPE,
+    stderr=subprocess.STDOUT,
+    text=True,
+    start_new_session=True,  # a failed test stops the launcher and its processes together
   )
   lines: list[str] = []
   reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True)
@@ -180,13 +185,18 @@ def test_a_killed_process_stops_the_run_with_an_error_naming_it(micro, reference
     rc = proc.wait(timeout=8 * HEARTBEAT_S + 30)
   finally:
     if proc.poll() is None:
-      proc.kill()
+      os.killpg(proc.pid, signal.SIGKILL)
   elapsed = time.monotonic() - killed_at
   reader.join(timeout=5)
   out = "".join(lines)
   assert rc != 0, out[-4000:]
   assert f"process 1 (pid {pid}) was killed by SIGKILL" in out, out[-4000:]
   assert "the run failed: process 1 was killed by SIGKILL first" in out, out[-4000:]
-  # The survivor left on its own, told by the coordination service which process went silent.
+  # The survivor left on its own, within the heartbeat timeout: its collective lost the peer's
+  # connection, or the coordination service missed the dead task's heartbeats (and names it).
   assert "(stopped by the launcher)" not in out, out[-4000:]
+  survivor = "".join(l for l in lines if l.startswith("[p0]"))
+  assert any(m in survivor for m in ("Connection closed by peer", "stopped sending heartbeats")), survivor[
+    -4000:
+  ]
   assert elapsed < 6 * HEARTBEAT_S + 15, (elapsed, out[-4000:])

@@ -1,6 +1,6 @@
 r"""Start a multi-process run: several processes on this machine, or one task of a cluster job.
 
-    # 2 processes x 2 CPU devices on this machine (what the tests run), or one process per GPU:
+    # 2 processes x 2 CPU devices on this machine (what the tests run):
     python launch/multihost.py --processes=2 --devices_per_process=2 -- \
         python -m vdp_jax.train --config=configs/libero.py:spatial --workdir=runs/spatial
     # one task of a SLURM job or of a TPU VM slice (launch/slurm.sbatch, launch/tpu_vm.sh):

@@ -31,13 +31,17 @@ from vdp_jax.convert import common
 from vdp_jax.data import rlds, schema
 
 CONTROL_MODE = "pd_ee_delta_pose"
-# Instructions of common ManiSkill3 tasks (the demonstrations carry none).
+# Instructions of common ManiSkill3 tasks (the demonstrations carry none); the paper's five are
+# also clients/maniskill/vdp_maniskill_client/tasks.py's, which the tests keep equal.
 INSTRUCTIONS = {
   "PickCube-v1": "pick up the red cube and move it to the goal position",
   "StackCube-v1": "stack the red cube on top of the green cube",
   "PushCube-v1": "push the cube to the goal region",
   "PullCube-v1": "pull the cube to the goal region",
   "PokeCube-v1": "use the peg to poke the cube to the goal region",
+  "PlaceSphere-v1": "place the sphere into the bin",
+  "PullCubeTool-v1": "use the hook to pull the cube to the goal region",
+  "StackPyramid-v1": "stack the three cubes into a pyramid",
   "LiftPegUpright-v1": "lift the peg and stand it upright",
   "PegInsertionSide-v1": "insert the peg into the hole of the box",
   "PlugCharger-v1": "plug the charger into the receptacle",

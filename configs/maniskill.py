@@ -2,9 +2,11 @@ r"""VolumeDP on the five ManiSkill3 tasks of the paper's Table II (Sec. IV-A).
 
 Paper settings: 256x256 images, two frames, 40^3 voxels, N = 200, 100 DDPM steps, ~150
 scripted demonstrations per task; one third-person camera for Poke Cube and Place Sphere, the
-third-person plus a wrist camera for Hook Cube, Stack Pyramid and Insert Peg.
+third-person plus a wrist camera for Hook Cube, Stack Pyramid and Insert Peg. In ManiSkill3 Hook
+Cube (PullCubeTool-v1) has no wrist camera (its robots have none), so it has the third-person one.
 
-    python -m vdp_jax.convert maniskill --src=demos/PokeCube-v1/motionplanning --dst=data/rlds/poke_cube
+    python launch/maniskill_demos.py --env_ids=PokeCube-v1 --num=150 --workdir=data
+
     python -m vdp_jax.train --config=configs/maniskill.py:poke_cube --workdir=runs/ms_poke_cube
 
 Variants: poke_cube, place_sphere, hook_cube, stack_pyramid, insert_peg; ',tiny' / ',runlocal'.
@@ -28,7 +30,8 @@ TASKS = {
   },
   "hook_cube": {
     "env_id": "PullCubeTool-v1",
-    "cameras": ("base_camera", "hand_camera"),
+    # The paper adds a wrist camera here, but PullCubeTool-v1's robots (panda, fetch) have none.
+    "cameras": ("base_camera",),
   },
   "stack_pyramid": {
     "env_id": "StackPyramid-v1",

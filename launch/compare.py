@@ -6,6 +6,16 @@ r"""Methods x MJX tasks x seeds: collect, train, evaluate, and the paper's Table
     python launch/compare.py ... --mode=print --launcher='sbatch launch/slurm.sbatch'  # cluster
     python launch/compare.py --workdir=runs/compare --summary_only                  # table again
     python launch/compare.py ... --tasks=hook_cube --summary_name=compare_hook_cube  # its own table
+    python launch/compare.py --backend=maniskill --workdir=runs/compare_ms --tasks=poke_cube,place_sphere \
+        --variant=runlocal --episodes=150 --eval_max_steps=200 --eval_num_envs=2  # in ManiSkill3 itself
+
+--backend=maniskill runs the paper's ManiSkill3 tasks themselves with configs/maniskill.py:
+demonstrations by ManiSkill's motion planners (python -m vdp_jax.experiments.maniskill demos, at
+the tasks' 128 x 128 cameras; training resizes them), evaluation of each final checkpoint through
+vdp_jax.serve and the ManiSkill client (python -m vdp_jax.experiments.maniskill evaluate) with
+the task's own step limit, or --eval_max_steps (the motion-planning demonstrations are longer than
+the 50-step limits of Poke Cube and Place Sphere), in --eval_num_envs env processes. Its table,
+plot and paired statistics are made as for MJX; give it a workdir of its own.
 
 --methods is a comma list of items; each item is either
     METHOD                       one of bc, diffusion_policy, dit_block_policy, volumedp
@@ -101,6 +111,13 @@ def build_parser() -> argparse.ArgumentParser:
     "--image_size", type=int, default=None, help="optional check: must equal the configs' model.image_hw"
   )
   parser.add_argument("--eval_episodes", type=int, default=64, help="evaluation episodes per run")
+  parser.add_argument(
+    "--backend", choices=compare.BACKENDS, default="mjx", help="mjx (the MJX tasks) or maniskill (ManiSkill3)"
+  )
+  parser.add_argument(
+    "--eval_max_steps", type=int, default=None, help="maniskill: episode step limit (default: the task's)"
+  )
+  parser.add_argument("--eval_num_envs", type=int, default=1, help="maniskill: env processes per evaluation")
   parser.add_argument("--collect_batch_size", type=int, default=16, help="parallel envs of vdp_jax.collect")
   parser.add_argument("--set", action="append", default=[], help="FIELD=VALUE for every run (repeatable)")
   parser.add_argument(
@@ -158,6 +175,9 @@ def main(argv: Sequence[str] | None = None, runner: runners.Runner | None = None
       image_size=args.image_size,
       eval_episodes=args.eval_episodes,
       collect_batch_size=args.collect_batch_size,
+      backend=args.backend,
+      eval_max_steps=args.eval_max_steps,
+      eval_num_envs=args.eval_num_envs,
     )
     if args.mode == "print":
       summary_argv = [] if name == "compare" else [f"--summary_name={name}"]

@@ -170,6 +170,68 @@ def test_commands_of_one_point_exactly():
   assert point["report"] == "/w/runs/no_aux/hook_cube/seed1/eval_final/hook_cube_no_aux.json"
 
 
+def test_maniskill_backend_commands_exactly():
+  """--backend=maniskill: demonstrations and evaluation by vdp_jax.experiments.maniskill, training
+  with configs/maniskill.py on the 128 px ManiSkill dataset, the same reset seeds and report path."""
+  plan = compare.build_plan(
+    [Method("volumedp")],
+    ["poke_cube"],
+    [1],
+    "/w",
+    variant="tiny",
+    steps=50,
+    episodes=20,
+    eval_episodes=16,
+    python="PY",
+    backend="maniskill",
+    eval_max_steps=200,
+    eval_num_envs=2,
+  )
+  (dataset,) = plan.datasets
+  assert dataset["argv"] == [
+    "PY",
+    "-m",
+    "vdp_jax.experiments.maniskill",
+    "demos",
+    "--env_id=PokeCube-v1",
+    "--num=20",
+    "--demos_dir=/w/data/maniskill_poke_cube_128px_20ep_source",
+    "--dst=/w/data/maniskill_poke_cube_128px_20ep",
+    "--seed=0",
+  ]
+  (point,) = plan.points
+  assert point["train_argv"][:5] == [
+    "PY",
+    "-m",
+    "vdp_jax.train",
+    "--config=configs/maniskill.py:poke_cube,tiny",
+    "--workdir=/w/runs/volumedp/poke_cube/seed1",
+  ]
+  assert "--config.data.paths=('/w/data/maniskill_poke_cube_128px_20ep',)" in point["train_argv"]
+  assert point["eval_argv"] == [
+    "PY",
+    "-m",
+    "vdp_jax.experiments.maniskill",
+    "evaluate",
+    "--checkpoint=/w/runs/volumedp/poke_cube/seed1/checkpoints",
+    "--step=50",
+    "--env_id=PokeCube-v1",
+    "--task=poke_cube",
+    "--episodes=16",
+    "--seed=1001",
+    "--name=volumedp",
+    "--out=/w/runs/volumedp/poke_cube/seed1/eval_final",
+    "--num_envs=2",
+    "--max_steps=200",
+  ]
+  assert point["report"] == "/w/runs/volumedp/poke_cube/seed1/eval_final/poke_cube_volumedp.json"
+  assert plan.settings["backend"] == "maniskill"
+  with pytest.raises(ValueError, match="apply to --backend=maniskill"):
+    compare.build_plan([Method("volumedp")], ["poke_cube"], [1], "/w", eval_max_steps=200)
+  with pytest.raises(ValueError, match="--backend 'isaac'"):
+    compare.build_plan([Method("volumedp")], ["poke_cube"], [1], "/w", backend="isaac")
+
+
 def test_train_flags_give_the_intended_config(monkeypatch):
   """The train argv, parsed by config_flags as vdp_jax.train does, sets every field as meant
   (strings without quotes, tuples as tuples)."""

@@ -44,7 +44,8 @@ def test_paper_settings_and_bounds(module, name):
 
 def test_camera_counts_follow_the_paper():
   assert _get("libero", "spatial").model.num_cameras == 1  # agentview only
-  single = {"poke_cube", "place_sphere"}
+  # Hook Cube: the paper's wrist camera does not exist on PullCubeTool-v1's robots in ManiSkill3.
+  single = {"poke_cube", "place_sphere", "hook_cube"}
   for name in VARIANTS["maniskill"]:
     assert _get("maniskill", name).model.num_cameras == (1 if name in single else 2), name
 

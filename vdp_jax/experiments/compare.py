@@ -28,6 +28,14 @@ from vdp_jax.experiments.runner import Runner, load_config_module, raise_if_stop
 
 CONFIG_FILE = "configs/mjx.py"
 mjx_configs = load_config_module(CONFIG_FILE)
+# The backends: the MJX look-alike tasks (vdp_jax.collect / vdp_jax.evaluate), or the paper's
+# ManiSkill3 tasks themselves (vdp_jax.experiments.maniskill: motion-planning demonstrations and
+# closed-loop evaluation in ManiSkill's own environment). Both configs name the same five tasks.
+CONFIG_FILES = {"mjx": CONFIG_FILE, "maniskill": "configs/maniskill.py"}
+BACKENDS = tuple(CONFIG_FILES)
+maniskill_configs = load_config_module(CONFIG_FILES["maniskill"])
+# ManiSkill3 renders the demonstrations at the tasks' camera size; training resizes them.
+MANISKILL_RENDER_SIZE = 128
 # Paper order of Table II: baselines first, the paper's method last.
 METHODS = ("bc", "diffusion_policy", "dit_block_policy", "volumedp")
 DEFAULT_METHODS = "volumedp,diffusion_policy,dit_block_policy"
@@ -207,16 +215,18 @@ def check_summary_name(name: str) -> None:
 
 
 # ----------------------------------------------------------------------------- configs, plan
-def config_arg(task: str, variant: str) -> str:
-  return f"{CONFIG_FILE}:{task}" + (f",{variant}" if variant else "")
+def config_arg(task: str, variant: str, backend: str = "mjx") -> str:
+  return f"{CONFIG_FILES[backend]}:{task}" + (f",{variant}" if variant else "")
 
 
-def resolve_config(task: str, variant: str, overrides: Mapping[str, Any], context: str):
-  """configs/mjx.py get_config('<task>[,variant]') with `overrides` applied, as train would.
+def resolve_config(task: str, variant: str, overrides: Mapping[str, Any], context: str, backend: str = "mjx"):
+  """configs/mjx.py (or configs/maniskill.py) get_config('<task>[,variant]') with `overrides`
+  applied, as train would.
 
   Raises ValueError naming `context` and the field for an unknown field or a wrong type."""
+  module = mjx_configs if backend == "mjx" else maniskill_configs
   try:
-    config = mjx_configs.get_config(f"{task},{variant}" if variant else task)
+    config = module.get_config(f"{task},{variant}" if variant else task)
   except ValueError as err:
     raise ValueError(f"--variant {variant!r}: {err}") from None
   for key, value in overrides.items():
@@ -234,7 +244,7 @@ def resolve_config(task: str, variant: str, overrides: Mapping[str, Any], contex
     except (AttributeError, KeyError, TypeError, ValueError) as err:
       message = str(err).split("\n")[0]
       raise ValueError(
-        f"{context}: cannot set config.{key}={value!r} in {config_arg(task, variant)}: {message}"
+        f"{context}: cannot set config.{key}={value!r} in {config_arg(task, variant, backend)}: {message}"
       ) from None
   return config
 
@@ -245,8 +255,9 @@ def config_flag(key: str, value: Any) -> str:
   return f"--config.{key}={value if isinstance(value, str) else sweep.format_value(value)}"
 
 
-def dataset_dir(workdir: str, task: str, image_size: int, episodes: int) -> str:
-  return os.path.join(workdir, "data", f"{task}_{image_size}px_{episodes}ep")
+def dataset_dir(workdir: str, task: str, image_size: int, episodes: int, backend: str = "mjx") -> str:
+  prefix = "" if backend == "mjx" else f"{backend}_"
+  return os.path.join(workdir, "data", f"{prefix}{task}_{image_size}px_{episodes}ep")
 
 
 def run_dir(workdir: str, method: str, task: str, seed: int) -> str:
@@ -283,8 +294,18 @@ def build_plan(
   eval_episodes: int = 64,
   collect_batch_size: int = 16,
   python: str = sys.executable,
+  backend: str = "mjx",
+  eval_max_steps: int | None = None,
+  eval_num_envs: int = 1,
 ) -> Plan:
-  """Every dataset and (method, task, seed) run with its exact commands; checks every override."""
+  """Every dataset and (method, task, seed) run with its exact commands; checks every override.
+
+  backend "maniskill": demonstrations and evaluation in ManiSkill3 (vdp_jax.experiments.maniskill)
+  with configs/maniskill.py; ``eval_max_steps`` None keeps each task's own step limit."""
+  if backend not in BACKENDS:
+    raise ValueError(f"--backend {backend!r}: expected one of {list(BACKENDS)}")
+  if backend == "mjx" and (eval_max_steps is not None or eval_num_envs != 1):
+    raise ValueError("--eval_max_steps and --eval_num_envs apply to --backend=maniskill, not mjx")
   sets = dict(sets or {})
   if steps is not None and "total_steps" in sets:
     raise ValueError("--steps and --set total_steps both given; use one")
@@ -295,44 +316,87 @@ def build_plan(
   datasets: dict[str, dict[str, Any]] = {}
   points = []
   for task in tasks:
-    resolve_config(task, variant, {**({"total_steps": steps} if steps is not None else {}), **sets}, "--set")
+    resolve_config(
+      task, variant, {**({"total_steps": steps} if steps is not None else {}), **sets}, "--set", backend
+    )
     for method in methods:
       overrides = {**({"total_steps": steps} if steps is not None else {}), **sets, **method.overrides}
-      config = resolve_config(task, variant, overrides, f"--methods {method.name!r}")
+      config = resolve_config(task, variant, overrides, f"--methods {method.name!r}", backend)
       h, w = tuple(config.model.image_hw)
       if h != w:
         raise ValueError(
-          f"--methods {method.name!r}: model.image_hw {(h, w)} of {config_arg(task, variant)} is not square; "
-          f"vdp_jax.collect renders square images"
+          f"--methods {method.name!r}: model.image_hw {(h, w)} of {config_arg(task, variant, backend)} is not "
+          f"square; vdp_jax.collect renders square images"
         )
       if image_size is not None and image_size != h:
         raise ValueError(
-          f"--image_size {image_size}: method {method.name!r} on {config_arg(task, variant)} uses "
+          f"--image_size {image_size}: method {method.name!r} on {config_arg(task, variant, backend)} uses "
           f"model.image_hw {(h, w)}; drop --image_size (it is read from the config) or pass "
           f"--set 'model.image_hw=({image_size}, {image_size})'"
         )
-      dst = dataset_dir(workdir, task, h, episodes)
+      if backend == "maniskill":
+        dst = dataset_dir(workdir, task, MANISKILL_RENDER_SIZE, episodes, backend)
+        argv = [
+          python,
+          "-m",
+          "vdp_jax.experiments.maniskill",
+          "demos",
+          f"--env_id={maniskill_configs.TASKS[task]['env_id']}",
+          f"--num={episodes}",
+          f"--demos_dir={dst}_source",
+          f"--dst={dst}",
+          f"--seed={COLLECT_SEED}",
+        ]
+      else:
+        dst = dataset_dir(workdir, task, h, episodes)
+        argv = [
+          python,
+          "-m",
+          "vdp_jax.collect",
+          f"--task={task}",
+          f"--episodes={episodes}",
+          f"--dst={dst}",
+          f"--image_size={h}",
+          f"--batch_size={collect_batch_size}",
+          f"--seed={COLLECT_SEED}",
+        ]
       if dst not in datasets:
-        datasets[dst] = {
-          "task": task,
-          "image_size": h,
-          "dst": dst,
-          "argv": [
-            python,
-            "-m",
-            "vdp_jax.collect",
-            f"--task={task}",
-            f"--episodes={episodes}",
-            f"--dst={dst}",
-            f"--image_size={h}",
-            f"--batch_size={collect_batch_size}",
-            f"--seed={COLLECT_SEED}",
-          ],
-        }
+        size = MANISKILL_RENDER_SIZE if backend == "maniskill" else h
+        datasets[dst] = {"task": task, "image_size": size, "dst": dst, "argv": argv}
       for seed in seeds:
         directory = run_dir(workdir, method.name, task, seed)
         full = {"seed": seed, "data.paths": (dst,), **overrides}
         total = int(config.total_steps)
+        eval_dir = os.path.dirname(report_path(directory, task, method.name))
+        if backend == "maniskill":
+          eval_argv = [
+            python,
+            "-m",
+            "vdp_jax.experiments.maniskill",
+            "evaluate",
+            f"--checkpoint={os.path.join(directory, 'checkpoints')}",
+            f"--step={total}",
+            f"--env_id={maniskill_configs.TASKS[task]['env_id']}",
+            f"--task={task}",
+            f"--episodes={eval_episodes}",
+            f"--seed={EVAL_SEED_OFFSET + seed}",
+            f"--name={method.name}",
+            f"--out={eval_dir}",
+            f"--num_envs={eval_num_envs}",
+            *([f"--max_steps={eval_max_steps}"] if eval_max_steps is not None else []),
+          ]
+        else:
+          eval_argv = [
+            python,
+            "-m",
+            "vdp_jax.evaluate",
+            f"--checkpoint={os.path.join(directory, 'checkpoints')}",
+            f"--step={total}",
+            f"--episodes={eval_episodes}",
+            f"--seed={EVAL_SEED_OFFSET + seed}",
+            f"--name={method.name}",
+            f"--out={eval_dir}",
+          ]
         points.append(
           {
             "method": method.name,
@@ -340,7 +404,7 @@ def build_plan(
             "seed": seed,
             "run_dir": directory,
             "data_dir": dst,
-            "config": config_arg(task, variant),
+            "config": config_arg(task, variant, backend),
             "overrides": full,
             "total_steps": total,
             "report": report_path(directory, task, method.name),
@@ -348,24 +412,15 @@ def build_plan(
               python,
               "-m",
               "vdp_jax.train",
-              f"--config={config_arg(task, variant)}",
+              f"--config={config_arg(task, variant, backend)}",
               f"--workdir={directory}",
               *(config_flag(k, v) for k, v in full.items()),
             ],
-            "eval_argv": [
-              python,
-              "-m",
-              "vdp_jax.evaluate",
-              f"--checkpoint={os.path.join(directory, 'checkpoints')}",
-              f"--step={total}",
-              f"--episodes={eval_episodes}",
-              f"--seed={EVAL_SEED_OFFSET + seed}",
-              f"--name={method.name}",
-              f"--out={os.path.dirname(report_path(directory, task, method.name))}",
-            ],
+            "eval_argv": eval_argv,
           }
         )
   settings = {
+    "backend": backend,
     "variant": variant,
     "steps": steps,
     "episodes": episodes,

@@ -5,8 +5,11 @@ Scripted demonstrations of one ManiSkill3 task, ready for ``python -m vdp_jax.co
   1. generate: ManiSkill's own Panda motion-planning solution of the task
      (``mani_skill.examples.motionplanning.panda``; for PokeCube-v1, which has none,
      ``vdp_maniskill_client.poke_cube``) runs from reset seeds --seed, --seed + 1, ... under
-     ``pd_joint_pos`` until --num demonstrations succeed (or --max_attempts); ManiSkill's
-     ``RecordEpisode`` keeps the successful ones in DIR/raw/trajectory.{h5,json};
+     ``pd_joint_pos`` until --num demonstrations succeed (or --max_attempts); a solution that
+     ends before its task's success flag is up (ManiSkill's solutions stop at the last command,
+     e.g. Place Sphere's release, while the object still moves) holds its last action for up to
+     --settle_steps steps until it is; ManiSkill's ``RecordEpisode`` keeps the successful ones
+     in DIR/raw/trajectory.{h5,json};
   2. replay: ``mani_skill.trajectory.replay_trajectory`` re-runs them from the same seeds under
      ``pd_ee_delta_pose`` with ``rgb`` observations (the task's cameras, 128 x 128) and keeps those
      whose replay succeeds, in DIR/<env_id>.rgb.pd_ee_delta_pose.<backend>.{h5,json};
@@ -31,6 +34,27 @@ from vdp_maniskill_client import envs, tasks
 REPLAY_CONTROL_MODE = envs.CONTROL_MODE
 
 
+class LastAction:
+  """Wraps an env (a gymnasium wrapper's step / reset / unwrapped) and remembers the last action."""
+
+  def __init__(self, env):
+    self.env = env
+    self.last = None
+
+  def __getattr__(self, name):
+    return getattr(self.env, name)
+
+  def step(self, action):
+    import numpy as np  # pylint: disable=import-outside-toplevel
+
+    self.last = np.array(action, copy=True)
+    return self.env.step(action)
+
+  def reset(self, *args, **kwargs):
+    self.last = None
+    return self.env.reset(*args, **kwargs)
+
+
 def solver(env_id: str):
   """The motion-planning solution of a task: ManiSkill's own, or this package's for PokeCube-v1."""
   if env_id == "PokeCube-v1":
@@ -44,7 +68,7 @@ def solver(env_id: str):
   return MP_SOLUTIONS[env_id]
 
 
-def generate(env_id: str, num: int, out_dir: str, seed: int, max_attempts: int) -> dict:
+def generate(env_id: str, num: int, out_dir: str, seed: int, max_attempts: int, settle_steps: int = 20) -> dict:
   """Step 1: successful pd_joint_pos demonstrations in out_dir/trajectory.{h5,json}."""
   from mani_skill.utils.wrappers.record import RecordEpisode  # pylint: disable=import-outside-toplevel
 
@@ -60,7 +84,8 @@ def generate(env_id: str, num: int, out_dir: str, seed: int, max_attempts: int) 
     record_reward=False,
     save_on_reset=False,
   )
-  kept, attempts, no_plan, unsuccessful, lengths, seeds = 0, 0, 0, 0, [], []
+  env = LastAction(env)
+  kept, attempts, no_plan, unsuccessful, settled, lengths, seeds = 0, 0, 0, 0, 0, [], []
   t0 = time.monotonic()
   episode_seed = seed
   while kept < num and attempts < max_attempts:
@@ -71,6 +96,12 @@ def generate(env_id: str, num: int, out_dir: str, seed: int, max_attempts: int) 
       print(f"{env_id} seed {episode_seed}: the planner raised {type(e).__name__}: {e}", file=sys.stderr)
       result = -1
     success = result != -1 and bool(result[-1]["success"].item())
+    held = 0
+    while result != -1 and not success and held < settle_steps and env.last is not None:
+      result = env.step(env.last)
+      held += 1
+      success = bool(result[-1]["success"].item())
+    settled += success and held > 0
     if success:
       kept += 1
       lengths.append(int(result[-1]["elapsed_steps"].item()))
@@ -91,6 +122,8 @@ def generate(env_id: str, num: int, out_dir: str, seed: int, max_attempts: int) 
     "attempts": attempts,
     "planner_no_plan": int(no_plan),
     "planner_unsuccessful": int(unsuccessful),
+    "settle_steps": settle_steps,
+    "succeeded_after_holding": int(settled),
     "generated": kept,
     "planner_success_rate": kept / attempts if attempts else float("nan"),
     "generated_lengths": lengths,
@@ -144,6 +177,7 @@ def parse(argv):
   p.add_argument("--seed", type=int, default=0, help="reset seed of the first attempt")
   p.add_argument("--max_attempts", type=int, default=None, help="default: 3 * num + 10")
   p.add_argument("--num_procs", type=int, default=1, help="processes of the replay")
+  p.add_argument("--settle_steps", type=int, default=20, help="most steps a finished plan holds its last action")
   args = p.parse_args(argv)
   if args.env_id not in tasks.TASKS:
     p.error(f"--env_id={args.env_id}: not one of {', '.join(tasks.TASKS)}")
@@ -161,7 +195,9 @@ def main(argv=None) -> int:
   raw = os.path.join(out, "raw")
   os.makedirs(raw)
   counts = {"env_id": args.env_id, "instruction": tasks.task(args.env_id).instruction, "requested": args.num}
-  counts.update(generate(args.env_id, args.num, raw, args.seed, args.max_attempts or 3 * args.num + 10))
+  counts.update(
+    generate(args.env_id, args.num, raw, args.seed, args.max_attempts or 3 * args.num + 10, args.settle_steps)
+  )
   if counts["generated"] == 0:
     print(f"{args.env_id}: no successful demonstration in {counts['attempts']} attempts", file=sys.stderr)
     return 1

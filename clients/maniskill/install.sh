@@ -16,7 +16,8 @@
 # PyTorch: `torch==2.13.0` is taken from pip's usual sources; from PyPI it is the CUDA build
 # (gigabytes). On a machine without a GPU, PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cpu
 # (or PIP_FIND_LINKS with a local CPU wheel) gets the CPU build. The environment is kept under
-# ${VDP_WORK:-$HOME/vdp_work}/venvs and reused while its pins match (clients/venv.sh).
+# ${VDP_WORK:-$HOME/vdp_work}/venvs and reused while its pins match (clients/venv.sh); this package
+# is imported from this checkout (a .pth file), so a clone elsewhere reuses the same environment.
 set -euo pipefail
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 MIN_MESA=24.3
@@ -66,9 +67,9 @@ fi
 CHECK="import numpy, torch, sapien, mplib, mani_skill, openpi_client.websocket_client_policy, vdp_maniskill_client
 assert numpy.__version__ < '2', numpy.__version__
 assert mani_skill.__version__ == '3.0.1', mani_skill.__version__"
-python="$(bash "$HERE/../venv.sh" maniskill-client "$CHECK" \
+python="$(bash "$HERE/../venv.sh" maniskill-client "$CHECK" --path "$HERE" \
   mani-skill==3.0.1 sapien==3.0.3 torch==2.13.0 mplib==0.1.1 "numpy<2" openpi-client==0.1.2 \
-  typing_extensions h5py pillow imageio -e "$HERE" | tail -n 1)"
+  typing_extensions h5py pillow imageio | tail -n 1)"
 if ! "$python" -m vdp_maniskill_client.renderer >&2; then
   exit 1
 fi

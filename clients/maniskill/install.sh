@@ -9,7 +9,8 @@
 # SAPIEN renders through Vulkan. With an NVIDIA GPU (nvidia-smi works) its driver is used. Without
 # one, Mesa's software rasteriser lavapipe must be 24.3 or newer: on Debian bookworm (Mesa 22.3.6)
 # this script, run as root, installs mesa-vulkan-drivers and libvulkan1 from bookworm-backports
-# (VDP_NO_APT=1 skips that); elsewhere it fails, naming what to install. Then
+# (VDP_NO_APT=1 skips that), and libgl1 where libGL.so.1 is missing; elsewhere it fails, naming
+# what to install. Then
 # `python -m vdp_maniskill_client.renderer` reports the device SAPIEN picked and fails unless it is a
 # GPU or lavapipe >= 24.3.
 #
@@ -43,25 +44,40 @@ lavapipe_version() {
 
 version_at_least() { [ "$(printf '%s\n%s\n' "$2" "$1" | sort -V | head -n 1)" = "$2" ]; }
 
+# System libraries: Vulkan's lavapipe (without a GPU) and libGL.so.1, which opencv-python (a
+# mani-skill dependency) loads on import.
+apt_packages=()
+apt_target=()
 if ! has_gpu; then
   found="$(lavapipe_version)"
   if [ -z "$found" ] || ! version_at_least "$found" "$MIN_MESA"; then
-    codename="$(. /etc/os-release 2>/dev/null && echo "${VERSION_CODENAME:-}")"
-    if [ "${VDP_NO_APT:-0}" != 1 ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 \
-      && [ "$codename" = bookworm ]; then
-      say "no GPU and lavapipe ${found:-missing} (< $MIN_MESA): installing mesa-vulkan-drivers from bookworm-backports"
-      echo "deb http://deb.debian.org/debian bookworm-backports main" >/etc/apt/sources.list.d/bookworm-backports.list
-      apt-get update -qq >&2
-      DEBIAN_FRONTEND=noninteractive apt-get install -y -qq -t bookworm-backports mesa-vulkan-drivers libvulkan1 >&2
-      found="$(lavapipe_version)"
-    fi
+    apt_packages+=(mesa-vulkan-drivers libvulkan1)
+    apt_target=(-t bookworm-backports)
   fi
-  if [ -z "$found" ] || ! version_at_least "$found" "$MIN_MESA"; then
-    say "no GPU, and SAPIEN's CPU renderer needs Mesa's lavapipe >= $MIN_MESA (found: ${found:-none});" \
-      "install mesa-vulkan-drivers >= $MIN_MESA (Debian bookworm: apt-get install -t bookworm-backports" \
-      "mesa-vulkan-drivers libvulkan1, with bookworm-backports in the apt sources)"
-    exit 1
+fi
+if ! ldconfig -p 2>/dev/null | grep -q 'libGL\.so\.1 '; then
+  apt_packages+=(libgl1)
+fi
+if [ "${#apt_packages[@]}" -gt 0 ]; then
+  codename="$(. /etc/os-release 2>/dev/null && echo "${VERSION_CODENAME:-}")"
+  if [ "${VDP_NO_APT:-0}" != 1 ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 \
+    && [ "$codename" = bookworm ]; then
+    say "installing ${apt_packages[*]} (lavapipe ${found:-none}; mesa-vulkan-drivers from bookworm-backports)"
+    echo "deb http://deb.debian.org/debian bookworm-backports main" >/etc/apt/sources.list.d/bookworm-backports.list
+    apt-get update -qq >&2
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${apt_target[@]}" "${apt_packages[@]}" >/dev/null
+    found="$(lavapipe_version)"
   fi
+fi
+if ! has_gpu && { [ -z "$found" ] || ! version_at_least "$found" "$MIN_MESA"; }; then
+  say "no GPU, and SAPIEN's CPU renderer needs Mesa's lavapipe >= $MIN_MESA (found: ${found:-none});" \
+    "install mesa-vulkan-drivers >= $MIN_MESA (Debian bookworm: apt-get install -t bookworm-backports" \
+    "mesa-vulkan-drivers libvulkan1, with bookworm-backports in the apt sources)"
+  exit 1
+fi
+if ! ldconfig -p 2>/dev/null | grep -q 'libGL\.so\.1 '; then
+  say "libGL.so.1 is missing (opencv-python, which mani-skill imports, needs it); install libgl1"
+  exit 1
 fi
 
 CHECK="import numpy, torch, sapien, mplib, mani_skill, openpi_client.websocket_client_policy, vdp_maniskill_client

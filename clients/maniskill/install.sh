@@ -55,7 +55,7 @@ if ! has_gpu; then
     apt_target=(-t bookworm-backports)
   fi
 fi
-if ! ldconfig -p 2>/dev/null | grep -q 'libGL\.so\.1 '; then
+if ! ldconfig -p 2>/dev/null | grep 'libGL\.so\.1 ' >/dev/null; then
   apt_packages+=(libgl1)
 fi
 if [ "${#apt_packages[@]}" -gt 0 ]; then
@@ -75,7 +75,7 @@ if ! has_gpu && { [ -z "$found" ] || ! version_at_least "$found" "$MIN_MESA"; };
     "mesa-vulkan-drivers libvulkan1, with bookworm-backports in the apt sources)"
   exit 1
 fi
-if ! ldconfig -p 2>/dev/null | grep -q 'libGL\.so\.1 '; then
+if ! ldconfig -p 2>/dev/null | grep 'libGL\.so\.1 ' >/dev/null; then
   say "libGL.so.1 is missing (opencv-python, which mani-skill imports, needs it); install libgl1"
   exit 1
 fi

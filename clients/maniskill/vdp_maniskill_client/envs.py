@@ -9,11 +9,13 @@ CONTROL_MODE = "pd_ee_delta_pose"
 
 
 def backends() -> tuple[str, str]:
-  """(sim_backend, render_backend): the GPU ones where torch sees CUDA, else the CPU ones
-  (physx on CPU, SAPIEN's Vulkan renderer on lavapipe)."""
+  """(sim_backend, render_backend): physx on the CPU always (the motion planners and
+  replay_trajectory's control-mode conversion run on it, and one env per process gains nothing
+  from GPU physics, so demonstrations and evaluation share one simulator); SAPIEN's renderer on
+  the GPU where torch sees CUDA, else on lavapipe."""
   import torch  # pylint: disable=import-outside-toplevel
 
-  return ("gpu", "gpu") if torch.cuda.is_available() else ("cpu", "cpu")
+  return ("cpu", "gpu") if torch.cuda.is_available() else ("cpu", "cpu")
 
 
 def max_steps(env_id: str) -> int:

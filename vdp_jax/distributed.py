@@ -75,9 +75,9 @@ def initialize(heartbeat_timeout_s: int = 100, initialization_timeout_s: int = 3
     shutdown_timeout_seconds=int(heartbeat_timeout_s),
   )
   if jax.process_count() > 1 and jax.default_backend() == "cpu":
-    # The persistent compilation cache keeps one XLA:CPU executable per program for all
-    # processes, but a CPU executable's collectives are bound to the process that compiled it:
-    # another process that loads it blocks in a collective that never completes.
+    # An XLA:CPU executable read back from the persistent compilation cache in a run of several
+    # processes blocks in its first cross-process collective (jax 0.12.1; also where the process
+    # reads the entry it wrote itself), so CPU runs of several processes compile afresh.
     jax.config.update("jax_enable_compilation_cache", False)
   log.info(
     "process %d of %d (%s), %d local of %d devices",

@@ -29,6 +29,12 @@ TASKS = {
 }
 
 
+# Evaluation time limits of the quickstart, in control steps, where the task's own leaves a
+# learner no slack: Poke Cube's scripted expert needs up to 58 of its 60 steps (37.5 on average
+# over 200 demonstrations), and the small CPU policy pushes more slowly than the expert.
+QUICKSTART_EPISODE_LENGTH = {"poke_cube": 150}
+
+
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   """Locked config for `arg` = '<task>[,tiny|,runlocal|,quickstart]'."""
   parts = [p.strip() for p in (arg or "").split(",") if p.strip()]
@@ -50,17 +56,17 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.checkpoint.best_metric = f"eval/{task}/success_rate"
   c.checkpoint.best_mode = "max"
   if quickstart:
-    # Small enough for a 2-core CPU: 64x64 images, a 10^3 volume, a 4-block decoder.
+    # Small enough for a 2-core CPU: 64x64 images, a 12^3 volume, a 4-block decoder.
     c.model.image_hw = (64, 64)
-    c.model.volume.grid_shape = (10, 10, 10)
+    # 12^3 (5.8 x 5.8 x 3.5 cm voxels; the cube is 4 cm) rather than 10^3 (7 cm): on Poke Cube
+    # at 3000 steps 20.3% against 6.2% on the same seed (RESULTS.md), for 1.3x the step's FLOPs.
+    c.model.volume.grid_shape = (12, 12, 12)
     c.model.tokens.num_tokens = 16
     c.model.decoder.width = 128
     c.model.decoder.depth = 4
     c.model.diffusion.num_train_steps = 100
     c.batch_size = 16
-    # lr 1e-3 for 3000 steps: at this model size lr 3e-4 for 2000 steps stays close to the random
-    # policy on poke_cube (RESULTS.md, "The embedded default").
-    c.total_steps = 3000
+    c.total_steps = 2000
     c.optim.lr = 1e-3
     c.optim.warmup_steps = 200
     c.data.num_workers = 2
@@ -68,9 +74,13 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.data.shift_pad = 4
     c.log_every = 50
     c.checkpoint.every = 500
-    c.eval.every = 1500
+    # No periodic evaluation: each one compiles an MJX rollout (minutes on 2 cores), and the
+    # quickstart evaluates the final policy on 64 episodes beside the baselines anyway.
+    c.eval.every = 0
+    c.checkpoint.keep_best = 0
     c.eval.episodes = 16
     c.eval.videos = 4
+    c.eval.episode_length = QUICKSTART_EPISODE_LENGTH.get(task, 0)
   if "runlocal" in flags:
     presets.apply_runlocal(c)
   c.lock()

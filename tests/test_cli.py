@@ -2,6 +2,7 @@
 spellings, --flag / --noflag, positionals, help, and a bad command line exiting 2 with one line."""
 
 import os
+import re
 import subprocess
 import sys
 
@@ -140,3 +141,41 @@ def test_python_m_exits_2_with_one_line(module, argv, named):
   assert proc.returncode == 2, proc.stderr[-2000:]
   assert named in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr[-2000:]
   assert "warp" not in proc.stdout + proc.stderr
+
+
+_CACHED_PROGRAM = """
+import jax, jax.numpy as jnp
+from vdp_jax import cli
+with cli.compilation_cache("prog"):
+  jax.jit(lambda x: jnp.sin(x) @ x.T)(jnp.ones((8, 8))).block_until_ready()
+"""
+
+
+def test_compilation_cache_reports_what_a_second_run_loads(tmp_path):
+  """JAX_COMPILATION_CACHE_DIR on: the first process compiles and adds the program, a second one
+  loads it, and each says so in one line; without the variable nothing is said."""
+  env = dict(
+    os.environ,
+    PYTHONPATH=ROOT,
+    JAX_PLATFORMS="cpu",
+    JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"),
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",  # this tiny program compiles in milliseconds
+  )
+  lines = []
+  for _ in range(2):
+    proc = subprocess.run(
+      [sys.executable, "-c", _CACHED_PROGRAM], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines.append(proc.stdout.strip().splitlines()[-1])
+  where = re.escape(f"prog: compilation cache {tmp_path / 'cache'}: ")
+  first = re.fullmatch(where + r"0 program\(s\) loaded from it, (\d+) compiled and added", lines[0])
+  assert first and int(first[1]) >= 1, lines[0]  # the matmul, and ones / sin as their own programs
+  second = re.fullmatch(
+    where + r"(\d+) program\(s\) loaded from it \(saving about \d+s of compiling\), 0 compiled and added",
+    lines[1],
+  )
+  assert second and second[1] == first[1], lines[1]
+  del env["JAX_COMPILATION_CACHE_DIR"]
+  proc = subprocess.run([sys.executable, "-c", _CACHED_PROGRAM], env=env, capture_output=True, text=True)
+  assert proc.returncode == 0 and proc.stdout == ""

@@ -63,3 +63,35 @@ def test_collect_removes_a_killed_runs_staging_directory(tmp_path, capsys, monke
     "(.demos.incomplete-0badc0de)"
   )
   assert sorted(os.listdir(tmp_path)) == ["demos"] and len(rlds.RLDSDataset(tmp_path / "demos")) == 2
+
+
+def test_reuse_keeps_a_collection_made_with_the_same_arguments(tmp_path, capsys, monkeypatch):
+  """--reuse: the same arguments keep the dataset without a rollout; other ones are an error naming
+  what differs, or with --overwrite a new collection."""
+  env = types.SimpleNamespace(instruction="poke the cube")
+  monkeypatch.setattr(collect.envs, "make", lambda *a, **k: env)
+  monkeypatch.setattr(collect, "collect", lambda *a, **k: iter([make_episode(seed=0), make_episode(seed=1)]))
+  monkeypatch.setattr(rlds, "default_embed_fn", lambda: fake_embed)
+  dst = tmp_path / "demos"
+  first = collect.main([f"--dst={dst}", "--episodes=2", "--reuse"])  # nothing there yet: collects
+  assert first["reused"] is False
+  stored = collect.stored_collect_arguments(str(dst))
+  assert stored["episodes"] == 2 and stored["image_size"] == 96 and stored["task"] == "poke_cube"
+  capsys.readouterr()
+
+  monkeypatch.setattr(collect, "collect", lambda *a, **k: pytest.fail("collected again"))
+  again = collect.main([f"--dst={dst}", "--episodes=2", "--reuse"])
+  assert again["reused"] is True
+  assert capsys.readouterr().out.startswith(f"{dst}: reusing the demonstrations collected there")
+
+  with pytest.raises(SystemExit) as exit_info:
+    collect.main([f"--dst={dst}", "--episodes=2", "--image_size=64", "--reuse"])
+  assert exit_info.value.code == 2
+  assert capsys.readouterr().err.strip() == (
+    f"vdp_jax.collect: bad command line: --dst {dst} was collected otherwise (image_size 96 there, "
+    "64 now); pass --overwrite to replace it"
+  )
+  monkeypatch.setattr(collect, "collect", lambda *a, **k: iter([make_episode(seed=2), make_episode(seed=3)]))
+  redone = collect.main([f"--dst={dst}", "--episodes=2", "--image_size=64", "--reuse", "--overwrite"])
+  assert redone["reused"] is False and collect.stored_collect_arguments(str(dst))["image_size"] == 64
+  assert "collected otherwise (image_size 96 there, 64 now); collecting again" in capsys.readouterr().out

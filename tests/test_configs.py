@@ -73,7 +73,9 @@ def test_tiny_and_runlocal_variants_are_small(module, name):
 
 def test_quickstart_variant():
   c = _get("mjx", "poke_cube,quickstart")
-  assert tuple(c.model.image_hw) == (64, 64) and c.eval.every > 0 and c.checkpoint.best_mode == "max"
+  assert tuple(c.model.image_hw) == (64, 64) and c.checkpoint.best_mode == "max"
+  # Evaluated once, after training, by launch/quickstart.sh, with room past the 60-step limit.
+  assert c.eval.every == 0 and c.checkpoint.keep_best == 0 and c.eval.episode_length == 150
 
 
 def test_configs_are_locked():

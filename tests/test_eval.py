@@ -153,6 +153,27 @@ def test_wilson_interval_reference_values():
   assert low == 0.0 and abs(high - 0.1611) < 1e-3
 
 
+def _report(name, wins, trials):
+  return {"policy": name, "successes": wins, "trials": trials}
+
+
+def test_require_better_gate_fails_when_the_intervals_overlap(capsys):
+  """The --require_better_than gate on outcome counts: the issue's 4/64 against random's 0/64
+  overlaps and exits 1 naming both; 20/64 is clear of it and passes."""
+  status = evaluate.require_better([_report("volumedp", 4, 64), _report("random", 0, 64)], "volumedp", "random")
+  printed = capsys.readouterr()
+  assert status == 1 and printed.out == ""
+  assert printed.err.strip() == (
+    "FAILED --require_better_than=random: volumedp is not statistically better than random: "
+    "4/64 (6.2%, Wilson 95% [2.5%, 15.0%]) against 0/64 (0.0%, [0.0%, 5.7%]): the intervals overlap, "
+    "so it is not shown better"
+  )
+  # A higher rate alone does not pass: 7/64's interval [5.4%, 20.9%] still reaches below 5.7%.
+  assert evaluate.require_better([_report("v", 7, 64), _report("random", 0, 64)], "v", "random") == 1
+  assert evaluate.require_better([_report("v", 20, 64), _report("random", 0, 64)], "v", "random") == 0
+  assert "v is better than random: 20/64 (31.2%" in capsys.readouterr().out
+
+
 def test_build_policy_rejects_bad_spec(env):
   with pytest.raises(ValueError, match="module:function"):
     evaluate.build_policy("nonsense", env, EvalConfig(), 4)
@@ -189,13 +210,23 @@ def test_evaluate_serves_a_checkpoint_beside_the_random_baseline(tmp_path, capsy
   printed = capsys.readouterr()
   rates = json.loads(printed.out.strip().splitlines()[-1])
   assert set(rates) == {"volumedp", "random"}
-  assert status == (0 if rates["volumedp"] > rates["random"] else 1)
+  # Two episodes each: whatever the outcomes, the 95% Wilson intervals overlap (2/2 gives
+  # [0.34, 1], 0/2 gives [0, 0.66]), so the gate fails and says so with both counts.
+  assert status == 1
+  won = {name: round(rate * 2) for name, rate in rates.items()}
+  assert (
+    f"FAILED --require_better_than=random: volumedp is not statistically better than random: "
+    f"{won['volumedp']}/2 (" in printed.err
+  )
+  assert f"against {won['random']}/2 (" in printed.err and "the intervals overlap" in printed.err
   for name in ("volumedp", "random"):
     report = json.loads((out / f"poke_cube_{name}.json").read_text())
     assert (
       report["episodes"] == 2 and report["seed"] == 0 and report["horizon"] == config.model.action_horizon
     )
     assert (out / f"poke_cube_{name}.gif").stat().st_size > 0
+    assert report["successes"] == round(2 * report["success_rate"]) and report["trials"] == 2
+    assert sorted(report["video"]["episodes"]) == [0, 1]  # both episodes, successes first
   assert (out / "summary.png").stat().st_size > 0
   # --perturb: the same checkpoint and resets seen through a moved camera whose calibration is
   # stale, and told rewrites of the instruction (one compile for both); the report names the
@@ -269,3 +300,28 @@ def test_evaluate_name_needs_a_checkpoint(capsys):
     evaluate.main(["--name=mine", "--policy=random"])
   assert exit_info.value.code == 2
   assert "--name names a --checkpoint policy" in capsys.readouterr().err
+
+
+def test_rollout_video_shows_labelled_successes_and_failures(tmp_path):
+  """Two successes and two failures of six episodes, upscaled 4x into 256-px panels under a green
+  or red band; the GIF has one frame per control step."""
+  assert artifacts.pick_episodes([False, True, False, True, True, False], 2, 2) == [1, 3, 0, 2]
+  assert artifacts.pick_episodes([False, False], 3, 1) == [0]
+  steps, frames = 5, np.zeros((5, 6, 64, 64, 3), np.uint8)
+  frames[:, :, 10, 20] = 255  # one white pixel per episode at (row 10, column 20)
+  success, lengths = [False, True, False, True, True, False], [5, 3, 5, 2, 4, 5]
+  tiled = artifacts.labelled_panels(frames, [1, 3, 0, 2], success, lengths, panel=256, columns=2)
+  band = 256 // 9
+  assert tiled.shape == (steps, 2 * (256 + band), 2 * 256, 3)
+  # The pixel is a 4x4 block in each panel, below its band.
+  assert (tiled[0, band + 40 : band + 44, 80:84] == 255).all() and tiled[0, band + 39, 80].max() == 0
+  green, red = tiled[0, 2, 2], tiled[0, 256 + band + 2, 2]  # a corner of each row's band
+  assert green[1] > 120 > green[0] and red[0] > 150 > red[1]
+  with pytest.raises(ValueError, match=r"episodes \[7\] not among the 6"):
+    artifacts.labelled_panels(frames, [7], success, lengths)
+  shown = artifacts.write_rollout_video(frames, success, lengths, tmp_path / "v.gif", successes=2, failures=1)
+  assert shown == [1, 3, 0]
+  import imageio.v3 as iio
+
+  gif = iio.imread(tmp_path / "v.gif", index=None)
+  assert gif.shape[:3] == (steps, 256 + band, 3 * 256)

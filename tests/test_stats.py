@@ -78,3 +78,22 @@ def test_level_summary_pairs_each_level_with_nominal_by_hand():
     "p": 1.0,
     "retained": pytest.approx(2 / 3),
   }
+
+
+def test_better_by_wilson_needs_intervals_apart():
+  # The run: 4/64 (Wilson [2.5%, 15.0%]) against random's 0/64 ([0, 5.7%]) overlap.
+  verdict = stats.better_by_wilson(4, 64, 0, 64)
+  assert not verdict["better"]
+  assert verdict["interval"] == pytest.approx([0.0245, 0.1500], abs=5e-4)
+  assert verdict["baseline_interval"] == pytest.approx([0.0, 3.8416 / 67.8416])
+  assert "4/64 (6.2%" in verdict["message"] and "0/64 (0.0%" in verdict["message"]
+  assert "overlap" in verdict["message"]
+  # 8/64: centre (0.125 + 0.0300) / 1.0600 = 0.1462, half 1.96 * 0.04408 / 1.0600 = 0.0815, so the
+  # lower end 0.0647 is above random's upper end 3.8416 / 67.8416 = 0.0566: apart.
+  apart = stats.better_by_wilson(8, 64, 0, 64)
+  assert apart["better"] and apart["interval"][0] == pytest.approx(0.0647, abs=5e-4)
+  assert not stats.better_by_wilson(7, 64, 0, 64)["better"]  # lower end 0.0540 < 0.0566
+  assert not stats.better_by_wilson(30, 64, 30, 64)["better"]
+  assert not stats.better_by_wilson(0, 0, 0, 64)["better"]
+  with pytest.raises(ValueError, match="policy successes must be in"):
+    stats.better_by_wilson(65, 64, 0, 64)

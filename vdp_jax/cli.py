@@ -335,7 +335,8 @@ def run_app(
   ``absl.app.run``, logging at WARNING unless ``--verbosity`` says otherwise. ``run``'s result is
   the exit status when it is an int, else 0. A full disk ends it through ``exit_on_disk_full``,
   naming the command's output directory: the first of its ``--out``, ``--dst`` or ``--workdir``
-  flags that is set."""
+  flags that is set. Compilations go through JAX's persistent cache when ``JAX_COMPILATION_CACHE_DIR``
+  is set, with one line at the end saying what it reused (``compilation_cache``)."""
   from absl import app  # pylint: disable=import-outside-toplevel
   from absl import logging as absl_logging  # pylint: disable=import-outside-toplevel
 
@@ -347,11 +348,63 @@ def run_app(
       # device notice) would bury the command's own output; --verbosity=0 brings it back.
       absl_logging.set_verbosity(absl_logging.WARNING)
     output = next((getattr(args, n) for n in OUTPUT_FLAGS if getattr(args, n, None)), None)
-    with exit_on_disk_full(prog, where=output and os.path.abspath(output)):
+    with exit_on_disk_full(prog, where=output and os.path.abspath(output)), compilation_cache(prog):
       status = run(args)
     return status if isinstance(status, int) else 0
 
   app.run(main, flags_parser=lambda argv: argv)  # already parsed above
+
+
+# jax.monitoring events of the persistent compilation cache, counted by compilation_cache.
+_CACHE_EVENTS = {"/jax/compilation_cache/cache_hits": "loaded", "/jax/compilation_cache/cache_misses": "added"}
+_CACHE_SAVED_EVENT = "/jax/compilation_cache/compile_time_saved_sec"
+_cache_counts: dict[str, float] = {"loaded": 0, "added": 0, "saved_s": 0.0}
+_cache_listening = False
+
+
+def _count_cache_event(event: str, **_) -> None:
+  if event in _CACHE_EVENTS:
+    _cache_counts[_CACHE_EVENTS[event]] += 1
+
+
+def _count_cache_seconds(event: str, seconds: float, **_) -> None:
+  if event == _CACHE_SAVED_EVENT:
+    _cache_counts["saved_s"] += seconds
+
+
+@contextlib.contextmanager
+def compilation_cache(prog: str) -> Iterator[None]:
+  """Reports JAX's persistent compilation cache over the block: when ``JAX_COMPILATION_CACHE_DIR``
+  names a directory (JAX reads the variable itself), every program that takes at least
+  ``jax_persistent_cache_min_compile_time_secs`` (1 s) to compile is written there, and a later run
+  compiling the same program on the same JAX version and device loads it instead. On leaving the
+  block one line says how many programs came from the cache (and the compile time that saved) and
+  how many were compiled and added. Without the variable it says nothing and changes nothing."""
+  global _cache_listening  # pylint: disable=global-statement
+  import jax  # pylint: disable=import-outside-toplevel
+
+  directory = jax.config.jax_compilation_cache_dir
+  if not directory:
+    yield
+    return
+  os.makedirs(directory, exist_ok=True)
+  if not _cache_listening:  # jax.monitoring has no public way to remove a listener: register once
+    jax.monitoring.register_event_listener(_count_cache_event)
+    jax.monitoring.register_event_duration_secs_listener(_count_cache_seconds)
+    _cache_listening = True
+  before = dict(_cache_counts)
+  try:
+    yield
+  finally:
+    loaded = int(_cache_counts["loaded"] - before["loaded"])
+    added = int(_cache_counts["added"] - before["added"])
+    saved = max(0.0, _cache_counts["saved_s"] - before["saved_s"])  # retrieval can outlast a tiny compile
+    print(
+      f"{prog}: compilation cache {directory}: {loaded} program(s) loaded from it"
+      + (f" (saving about {saved:.0f}s of compiling)" if loaded else "")
+      + f", {added} compiled and added",
+      flush=True,
+    )
 
 
 @contextlib.contextmanager

@@ -125,6 +125,8 @@ def collect(
   rollout = rollout or make_rollout(env)
   max_batches = max_batches or 3 * (num_episodes // batch_size + 1)
   produced = attempted = 0
+  if log:
+    log(f"{env.name}: rolling out the expert {batch_size} episodes at a time; batch 0 compiles first")
   for b in range(max_batches):
     t0 = time.time()
     obs, actions, success, nan, _, _ = jax.device_get(rollout(batch_keys(seed, b, batch_size)))
@@ -149,10 +151,37 @@ def collect(
           log(f"{env.name}: {produced} successful of {attempted} attempted")
         return
     if log:
-      log(f"batch {b}: {produced}/{num_episodes} episodes ({time.time() - t0:.1f}s)")
+      compiled = " with compiling the batched rollout" if b == 0 else ""
+      log(f"batch {b}: {produced}/{num_episodes} episodes ({time.time() - t0:.1f}s{compiled})")
   raise RuntimeError(
     f"collect: only {produced} of {attempted} expert episodes of {env.name} succeeded; wanted {num_episodes}"
   )
+
+
+def collect_arguments(args: types.SimpleNamespace) -> dict[str, Any]:
+  """What decides a collection's episodes, stored in its metadata.json (``--reuse`` compares it):
+  the flags that change them and the package version (whose tasks and experts recorded them)."""
+  import vdp_jax  # pylint: disable=import-outside-toplevel
+
+  keys = ("task", "episodes", "image_size", "batch_size", "seed", "depth", "wrist_camera")
+  return {**{k: getattr(args, k) for k in keys}, "vdp_jax_version": vdp_jax.__version__}
+
+
+def stored_collect_arguments(dst: str) -> dict[str, Any] | None:
+  """The collect_arguments of the dataset in ``dst``; None when its metadata.json lacks them or
+  cannot be read."""
+  import json  # pylint: disable=import-outside-toplevel
+
+  try:
+    with open(os.path.join(dst, "metadata.json"), encoding="utf-8") as f:
+      stored = json.load(f).get("collect_arguments")
+  except (OSError, ValueError, AttributeError):
+    return None
+  return stored if isinstance(stored, dict) else None
+
+
+def _format(arguments: dict[str, Any]) -> str:
+  return ", ".join(f"{k}={v}" for k, v in arguments.items())
 
 
 def define_flags(flag_values: flags.FlagValues) -> flags.FlagValues:
@@ -170,6 +199,13 @@ def define_flags(flag_values: flags.FlagValues) -> flags.FlagValues:
     "wrist_camera", "default", ("default", "on", "off"), "wrist camera (default: the task's)", **fv
   )
   flags.DEFINE_boolean("overwrite", False, "replace an existing dst", **fv)
+  flags.DEFINE_boolean(
+    "reuse",
+    False,
+    "keep an existing dst collected with the same arguments (its metadata.json's collect_arguments) "
+    "and exit; one collected otherwise is an error unless --overwrite",
+    **fv,
+  )
   return flag_values
 
 
@@ -184,7 +220,21 @@ def run(args: types.SimpleNamespace) -> dict[str, Any]:
   "seconds"}."""
   if args.episodes < 1:
     cli.usage_error(PROG, f"--episodes must be >= 1, got {args.episodes}")
-  if os.path.exists(args.dst) and not args.overwrite:
+  wanted = collect_arguments(args)
+  if os.path.exists(args.dst) and args.reuse:
+    stored = stored_collect_arguments(args.dst)
+    if stored == wanted:
+      print(f"{args.dst}: reusing the demonstrations collected there with the same arguments ({_format(wanted)})")
+      return {"summary": None, "seconds": 0.0, "reused": True}
+    differ = (
+      "no collect_arguments in its metadata.json"
+      if stored is None
+      else ", ".join(f"{k} {stored.get(k)!r} there, {wanted[k]!r} now" for k in wanted if stored.get(k) != wanted[k])
+    )
+    if not args.overwrite:
+      cli.usage_error(PROG, f"--dst {args.dst} was collected otherwise ({differ}); pass --overwrite to replace it")
+    print(f"{args.dst}: collected otherwise ({differ}); collecting again")
+  elif os.path.exists(args.dst) and not args.overwrite:
     # Before the env compiles: the writer would refuse only after the first batch of rollouts.
     cli.usage_error(PROG, f"--dst {args.dst} exists; pass --overwrite to replace it")
   from vdp_jax.data import rlds  # the data writer (TFDS / array_record) only when writing
@@ -200,11 +250,11 @@ def run(args: types.SimpleNamespace) -> dict[str, Any]:
     args.dataset_name or f"{args.task}_expert",
     overwrite=args.overwrite,
     description=f"Scripted-expert demonstrations of vdp_jax.envs {args.task}: {env.instruction}",
-    extra_info={"task": args.task, "image_size": args.image_size, "seed": args.seed},
+    extra_info={"task": args.task, "image_size": args.image_size, "seed": args.seed, "collect_arguments": wanted},
     log_fn=print,
   )
   print(f"wrote {args.episodes} episodes to {args.dst} in {time.time() - t0:.1f}s: {summary}")
-  return {"summary": summary, "seconds": time.time() - t0}
+  return {"summary": summary, "seconds": time.time() - t0, "reused": False}
 
 
 if __name__ == "__main__":

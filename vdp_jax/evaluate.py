@@ -24,8 +24,11 @@ changed fields, {} when nominal, and its ``perturbation_draws``, per episode the
 each reset drew, e.g. ``camera_rot_deg``), ``<task>_<policy>.gif`` (a few rollouts) and ``summary.png``
 (all policies). Exit status 2 if any episode had non-finite physics (reported as an error, not
 counted as a failure), or with one line naming it if ``--checkpoint`` holds no finished checkpoint;
-1 if ``--require_better_than=<baseline>`` and the policy's success rate is not above it, or if the
-disk fills while writing ``--out`` (one line naming the file).
+1 if ``--require_better_than=<baseline>`` and the policy is not statistically better than it (its 95%
+Wilson interval does not lie wholly above the baseline's, ``stats.better_by_wilson``; the counts and
+intervals go to stderr), or if the disk fills while writing ``--out`` (one line naming the file).
+The GIF shows up to three successful and three failed episodes of the first 64, each upscaled to
+256 px under a SUCCESS / FAILURE band (``artifacts.write_rollout_video``).
 
 ``--token_focus`` (with ``--checkpoint`` of a VolumeDP policy) runs no rollout: it prints where the
 spatial tokens look on the scripted expert's states (``vdp_jax.eval.token_focus``) and writes
@@ -52,6 +55,8 @@ with cli.quiet_missing_warp():  # the first import of mujoco.mjx: see quiet_miss
   from vdp_jax.eval import artifacts, rollout
 
 PROG = "vdp_jax.evaluate"
+# Episodes whose frames are kept, for the video to show successes and failures from.
+VIDEO_POOL = 64
 
 
 def build_policy(spec: str, env: envs.TabletopEnv, config: rollout.EvalConfig, text_dim: int):
@@ -139,7 +144,8 @@ def load_checkpoint_policy(directory: str, args: types.SimpleNamespace):
     task,
     image_hw=image_hw,
     wrist_camera=config.model.num_cameras > 1,
-    episode_length=args.episode_length,
+    # The saved config's evaluation limit (config.eval.episode_length; 0: the task's) unless a flag names one.
+    episode_length=args.episode_length or config.eval.get("episode_length", 0) or None,
     depth=rollout.needs_depth(policy),  # GT-depth ablation: the policy reads observation['depth']
     perturbation=args.perturbation,
   )
@@ -149,6 +155,7 @@ def load_checkpoint_policy(directory: str, args: types.SimpleNamespace):
     execute=args.execute or config.eval.replan_every,
     num_frames=config.model.obs_horizon,
     seed=args.seed,
+    video_episodes=min(args.episodes, VIDEO_POOL),
   )
   sampler = rollout.FixedSampler(
     policy, args.num_inference_steps or config.eval.num_inference_steps, args.sampler or config.eval.sampler
@@ -167,21 +174,52 @@ def run_policies(
   reports = []
   for name, policy, params in named_policies:
     run = rollout.make_evaluator(env, policy, config, text_dim=int(text.shape[-1]))
+    print(
+      f"[evaluate] {name}: compiling the rollout of {config.num_episodes} episodes x "
+      f"{env.episode_length} steps ...",
+      flush=True,
+    )
     t0 = time.time()
-    results = run(params, text)
+    compiled = run.lower(params, text).compile()
+    t1 = time.time()
+    print(f"[evaluate] {name}: compiled in {t1 - t0:.0f}s; rolling out ...", flush=True)
+    results = compiled(params, text)
     report = rollout.summarize(env, results, config, name)
     report["perturbation"] = env.config.perturbation.changed()
     report["perturbation_draws"] = draws
     report.update(told or {})  # under paraphrase: what draws["instruction_index"] indexes
     report["seconds"] = time.time() - t0
+    report["compile_seconds"] = t1 - t0
     reports.append(report)
     if out_dir:
       os.makedirs(out_dir, exist_ok=True)
+      video = os.path.join(out_dir, f"{env.name}_{name}.gif")
+      shown = artifacts.write_rollout_video(results["frames"], report["success"], report["lengths"], video)
+      report["video"] = {"path": os.path.basename(video), "episodes": shown}
       artifacts.write_report(report, os.path.join(out_dir, f"{env.name}_{name}.json"))
-      artifacts.write_video(results["frames"], os.path.join(out_dir, f"{env.name}_{name}.gif"))
   if out_dir:
     artifacts.write_plot(reports, os.path.join(out_dir, "summary.png"))
   return reports
+
+
+def require_better(reports, name: str, baseline: str) -> int:
+  """The --require_better_than gate: 0 when policy ``name``'s success rate is statistically above
+  ``baseline``'s (``stats.better_by_wilson``: their 95% Wilson intervals do not overlap), else 1,
+  with the counts and intervals of both on stderr."""
+  from vdp_jax.eval import stats  # pylint: disable=import-outside-toplevel
+
+  by_name = {r["policy"]: r for r in reports}
+  policy, base = by_name[name], by_name[baseline]
+  verdict = stats.better_by_wilson(policy["successes"], policy["trials"], base["successes"], base["trials"])
+  if verdict["better"]:
+    print(f"{name} is better than {baseline}: {verdict['message']}")
+    return 0
+  print(
+    f"FAILED --require_better_than={baseline}: {name} is not statistically better than {baseline}: "
+    f"{verdict['message']}",
+    file=sys.stderr,
+  )
+  return 1
 
 
 def run_token_focus(env, policy, params, text, config: rollout.EvalConfig, args, name: str) -> int:
@@ -219,7 +257,9 @@ def define_flags(flag_values: flags.FlagValues) -> flags.FlagValues:
   flags.DEFINE_integer("image_size", None, "default 128 / the checkpoint's", **fv)
   flags.DEFINE_integer("num_inference_steps", None, "default: config.eval's", **fv)
   flags.DEFINE_enum("sampler", None, ("ddpm", "ddim"), "default: config.eval's", **fv)
-  flags.DEFINE_integer("episode_length", None, "control steps (default: the task's)", **fv)
+  flags.DEFINE_integer(
+    "episode_length", None, "control steps (default: the checkpoint's config.eval.episode_length, else the task's)", **fv
+  )
   flags.DEFINE_integer("seed", 0, "seed of the episodes' resets", **fv)
   flags.DEFINE_string(
     "perturb",
@@ -244,7 +284,11 @@ def define_flags(flag_values: flags.FlagValues) -> flags.FlagValues:
   )
   flags.DEFINE_float("focus_radius", 0.08, "--token_focus ball radius, metres", **fv)
   flags.DEFINE_string(
-    "require_better_than", None, "exit 1 unless the policy beats this baseline's success rate", **fv
+    "require_better_than",
+    None,
+    "exit 1 unless the policy is statistically better than this baseline: its 95% Wilson interval "
+    "lies above the baseline's",
+    **fv,
   )
   return flag_values
 
@@ -300,6 +344,7 @@ def run(args: types.SimpleNamespace) -> int:
       execute=args.execute or 8,
       num_frames=args.num_frames,
       seed=args.seed,
+      video_episodes=min(args.episodes, VIDEO_POOL),
     )
     size = args.image_size or 128
     env = envs.make(
@@ -346,14 +391,7 @@ def run(args: types.SimpleNamespace) -> int:
   if errors:
     return 2
   if args.require_better_than:
-    rates = {r["policy"]: r["success_rate"] for r in reports}
-    if not rates[named[0][0]] > rates[args.require_better_than]:
-      print(
-        f"{named[0][0]} ({rates[named[0][0]]:.3f}) did not beat {args.require_better_than} "
-        f"({rates[args.require_better_than]:.3f})",
-        file=sys.stderr,
-      )
-      return 1
+    return require_better(reports, named[0][0], args.require_better_than)
   return 0
 
 

@@ -207,6 +207,7 @@ def train_config(size: str = "paper") -> ml_collections.ConfigDict:
   c.eval.every = 0  # steps between MJX closed-loop evaluations; 0 disables
   c.eval.task = ""  # vdp_jax.envs task name
   c.eval.episodes = 16  # parallel environments (one batch)
+  c.eval.episode_length = 0  # control steps per episode; 0: the task's default_episode_length
   c.eval.replan_every = 8  # actions executed from each predicted chunk
   c.eval.num_inference_steps = 10  # DDIM steps used in evaluation (training-time speed)
   c.eval.sampler = "ddim"

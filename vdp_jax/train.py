@@ -512,7 +512,10 @@ def _train(config, workdir: str, stop: int, evaluator, guard) -> dict[str, Any]:
           if step == start:
             with jax.transfer_guard("allow"):
               policy.check_obs({k: trainer.local_rows(batch[k]) for k in policy.obs_keys})
+            bar.set_description("compile", refresh=True)  # the first call compiles the step
           state, metrics = step_fn(state, batch, train_rng)
+          if step == start:
+            bar.set_description("train", refresh=False)
           # The previous step's metrics are read while this one runs, so the device never waits.
           with jax.transfer_guard("allow"):
             if pending is not None:
@@ -641,7 +644,10 @@ def main(argv) -> None:
     with cli.quiet_missing_warp():
       from vdp_jax import envs  # noqa: F401  # pylint: disable=import-outside-toplevel,unused-import
   advice = "then rerun the same command: it resumes from the last finished checkpoint"
-  with cli.exit_on_disk_full("vdp_jax.train", where=os.path.abspath(flags_.workdir), advice=advice):
+  where = os.path.abspath(flags_.workdir)
+  with cli.exit_on_disk_full("vdp_jax.train", where=where, advice=advice), cli.compilation_cache(
+    "vdp_jax.train"
+  ):
     try:
       result = train(config, flags_.workdir, stop_at_step=flags_.stop_at_step)
     except checkpoint_lib.ResumeError as err:

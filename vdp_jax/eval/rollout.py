@@ -308,6 +308,8 @@ def summarize(
     "policy": policy_name,
     "episodes": int(len(success)),
     "success_rate": wins / trials if trials else float("nan"),
+    "successes": wins,  # of the "trials" episodes with finite physics
+    "trials": trials,
     "success_ci95": [low, high],
     "ci_method": "wilson",
     "mean_length": float(lengths[valid].mean()) if trials else float("nan"),

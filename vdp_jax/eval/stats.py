@@ -39,6 +39,36 @@ def sign_test_p(only_a: int, only_b: int) -> float:
   return min(1.0, 2 * tail / 2**n) if n else 1.0
 
 
+def better_by_wilson(
+  wins: int, trials: int, baseline_wins: int, baseline_trials: int, z: float = 1.96
+) -> dict[str, Any]:
+  """Whether a policy's success rate is statistically above a baseline's: its Wilson interval
+  (``wilson_interval``, 95% for z = 1.96) lies wholly above the baseline's, i.e. the policy's lower
+  end exceeds the baseline's upper end. Non-overlapping 95% intervals are a stricter criterion than
+  a 5% test of the difference, so a pass is a clear one. Returns {"better": bool, "rate",
+  "interval", "baseline_rate", "baseline_interval", "message": one line with all the numbers}."""
+  for name, k, n in (("policy", wins, trials), ("baseline", baseline_wins, baseline_trials)):
+    if not 0 <= k <= n:
+      raise ValueError(f"better_by_wilson: {name} successes must be in [0, trials], got {k} of {n}")
+  interval, base = wilson_interval(wins, trials, z), wilson_interval(baseline_wins, baseline_trials, z)
+  better = trials > 0 and baseline_trials > 0 and interval[0] > base[1]
+  rate = wins / trials if trials else float("nan")
+  base_rate = baseline_wins / baseline_trials if baseline_trials else float("nan")
+  message = (
+    f"{wins}/{trials} ({rate:.1%}, Wilson 95% [{interval[0]:.1%}, {interval[1]:.1%}]) against "
+    f"{baseline_wins}/{baseline_trials} ({base_rate:.1%}, [{base[0]:.1%}, {base[1]:.1%}]): "
+    + ("the intervals are apart" if better else "the intervals overlap, so it is not shown better")
+  )
+  return {
+    "better": bool(better),
+    "rate": rate,
+    "interval": list(interval),
+    "baseline_rate": base_rate,
+    "baseline_interval": list(base),
+    "message": message,
+  }
+
+
 def permutation_p_larger(larger: np.ndarray, other: np.ndarray, permutations: int = 20000) -> float | None:
   """One-sided permutation p that the values of `larger` are larger than those of `other`: the
   share of random relabellings of the pooled values whose difference of group means is at least

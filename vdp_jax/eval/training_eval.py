@@ -42,6 +42,7 @@ class MJXEvaluator:
       c.task,
       image_hw=tuple(config.model.image_hw),
       wrist_camera=config.model.num_cameras > 1,
+      episode_length=c.get("episode_length", 0) or None,
       depth=rollout.needs_depth(policy),  # GT-depth ablation: the policy reads observation['depth']
     )
     cameras = tuple(x for x in config.data.cameras if x)

@@ -160,7 +160,9 @@ def _report(name, wins, trials):
 def test_require_better_gate_fails_when_the_intervals_overlap(capsys):
   """The --require_better_than gate on outcome counts: the issue's 4/64 against random's 0/64
   overlaps and exits 1 naming both; 20/64 is clear of it and passes."""
-  status = evaluate.require_better([_report("volumedp", 4, 64), _report("random", 0, 64)], "volumedp", "random")
+  status = evaluate.require_better(
+    [_report("volumedp", 4, 64), _report("random", 0, 64)], "volumedp", "random"
+  )
   printed = capsys.readouterr()
   assert status == 1 and printed.out == ""
   assert printed.err.strip() == (

@@ -38,9 +38,7 @@ from typing import Any, Callable, Iterator, NoReturn, Sequence
 
 from absl import flags
 
-HELP_ARGS = frozenset(
-  {"-h", "-?", "-help", "--help", "-helpshort", "--helpshort", "-helpfull", "--helpfull"}
-)
+HELP_ARGS = frozenset({"-h", "-?", "-help", "--help", "-helpshort", "--helpshort", "-helpfull", "--helpfull"})
 
 # What mujoco.mjx prints (print, not logging) on import when its optional Warp backend is not
 # installed; the package's MJX code runs the JAX implementation, which does not need Warp.
@@ -356,7 +354,10 @@ def run_app(
 
 
 # jax.monitoring events of the persistent compilation cache, counted by compilation_cache.
-_CACHE_EVENTS = {"/jax/compilation_cache/cache_hits": "loaded", "/jax/compilation_cache/cache_misses": "added"}
+_CACHE_EVENTS = {
+  "/jax/compilation_cache/cache_hits": "loaded",
+  "/jax/compilation_cache/cache_misses": "added",
+}
 _CACHE_SAVED_EVENT = "/jax/compilation_cache/compile_time_saved_sec"
 _cache_counts: dict[str, float] = {"loaded": 0, "added": 0, "saved_s": 0.0}
 _cache_listening = False

@@ -224,15 +224,21 @@ def run(args: types.SimpleNamespace) -> dict[str, Any]:
   if os.path.exists(args.dst) and args.reuse:
     stored = stored_collect_arguments(args.dst)
     if stored == wanted:
-      print(f"{args.dst}: reusing the demonstrations collected there with the same arguments ({_format(wanted)})")
+      print(
+        f"{args.dst}: reusing the demonstrations collected there with the same arguments ({_format(wanted)})"
+      )
       return {"summary": None, "seconds": 0.0, "reused": True}
     differ = (
       "no collect_arguments in its metadata.json"
       if stored is None
-      else ", ".join(f"{k} {stored.get(k)!r} there, {wanted[k]!r} now" for k in wanted if stored.get(k) != wanted[k])
+      else ", ".join(
+        f"{k} {stored.get(k)!r} there, {wanted[k]!r} now" for k in wanted if stored.get(k) != wanted[k]
+      )
     )
     if not args.overwrite:
-      cli.usage_error(PROG, f"--dst {args.dst} was collected otherwise ({differ}); pass --overwrite to replace it")
+      cli.usage_error(
+        PROG, f"--dst {args.dst} was collected otherwise ({differ}); pass --overwrite to replace it"
+      )
     print(f"{args.dst}: collected otherwise ({differ}); collecting again")
   elif os.path.exists(args.dst) and not args.overwrite:
     # Before the env compiles: the writer would refuse only after the first batch of rollouts.
@@ -250,7 +256,12 @@ def run(args: types.SimpleNamespace) -> dict[str, Any]:
     args.dataset_name or f"{args.task}_expert",
     overwrite=args.overwrite,
     description=f"Scripted-expert demonstrations of vdp_jax.envs {args.task}: {env.instruction}",
-    extra_info={"task": args.task, "image_size": args.image_size, "seed": args.seed, "collect_arguments": wanted},
+    extra_info={
+      "task": args.task,
+      "image_size": args.image_size,
+      "seed": args.seed,
+      "collect_arguments": wanted,
+    },
     log_fn=print,
   )
   print(f"wrote {args.episodes} episodes to {args.dst} in {time.time() - t0:.1f}s: {summary}")

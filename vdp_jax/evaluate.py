@@ -258,7 +258,10 @@ def define_flags(flag_values: flags.FlagValues) -> flags.FlagValues:
   flags.DEFINE_integer("num_inference_steps", None, "default: config.eval's", **fv)
   flags.DEFINE_enum("sampler", None, ("ddpm", "ddim"), "default: config.eval's", **fv)
   flags.DEFINE_integer(
-    "episode_length", None, "control steps (default: the checkpoint's config.eval.episode_length, else the task's)", **fv
+    "episode_length",
+    None,
+    "control steps (default: the checkpoint's config.eval.episode_length, else the task's)",
+    **fv,
   )
   flags.DEFINE_integer("seed", 0, "seed of the episodes' resets", **fv)
   flags.DEFINE_string(

@@ -645,8 +645,9 @@ def main(argv) -> None:
       from vdp_jax import envs  # noqa: F401  # pylint: disable=import-outside-toplevel,unused-import
   advice = "then rerun the same command: it resumes from the last finished checkpoint"
   where = os.path.abspath(flags_.workdir)
-  with cli.exit_on_disk_full("vdp_jax.train", where=where, advice=advice), cli.compilation_cache(
-    "vdp_jax.train"
+  with (
+    cli.exit_on_disk_full("vdp_jax.train", where=where, advice=advice),
+    cli.compilation_cache("vdp_jax.train"),
   ):
     try:
       result = train(config, flags_.workdir, stop_at_step=flags_.stop_at_step)

@@ -105,7 +105,13 @@ def labelled_panels(
       img = Image.new("RGB", (panel, band), colour)
       draw = ImageDraw.Draw(img)
       draw.text((4, band * 0.12), text, fill="white", font=font)
-      draw.text((panel - 4, band * 0.12), f"episode {i}, step {min(t + 1, length)}", fill="white", font=font, anchor="ra")
+      draw.text(
+        (panel - 4, band * 0.12),
+        f"episode {i}, step {min(t + 1, length)}",
+        fill="white",
+        font=font,
+        anchor="ra",
+      )
       out[t, y0 : y0 + band, x0 : x0 + panel] = np.asarray(img)
   return out
 

@@ -49,6 +49,7 @@ import numpy as np
 from absl import flags
 
 from vdp_jax import cli
+from vdp_jax.paths import as_path
 
 with cli.quiet_missing_warp():  # the first import of mujoco.mjx: see quiet_missing_warp
   from vdp_jax import envs
@@ -192,13 +193,14 @@ def run_policies(
     report["compile_seconds"] = t1 - t0
     reports.append(report)
     if out_dir:
-      os.makedirs(out_dir, exist_ok=True)
-      video = os.path.join(out_dir, f"{env.name}_{name}.gif")
+      out = as_path(out_dir)
+      out.mkdir(parents=True, exist_ok=True)
+      video = out / f"{env.name}_{name}.gif"
       shown = artifacts.write_rollout_video(results["frames"], report["success"], report["lengths"], video)
-      report["video"] = {"path": os.path.basename(video), "episodes": shown}
-      artifacts.write_report(report, os.path.join(out_dir, f"{env.name}_{name}.json"))
+      report["video"] = {"path": video.name, "episodes": shown}
+      artifacts.write_report(report, out / f"{env.name}_{name}.json")
   if out_dir:
-    artifacts.write_plot(reports, os.path.join(out_dir, "summary.png"))
+    artifacts.write_plot(reports, as_path(out_dir) / "summary.png")
   return reports
 
 
@@ -237,8 +239,9 @@ def run_token_focus(env, policy, params, text, config: rollout.EvalConfig, args,
   )
   print(token_focus.format_report(report, name))
   if args.out:
-    os.makedirs(args.out, exist_ok=True)
-    artifacts.write_report(report, os.path.join(args.out, f"{env.name}_{name}_token_focus.json"))
+    out = as_path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    artifacts.write_report(report, out / f"{env.name}_{name}_token_focus.json")
   return 0
 
 

@@ -137,7 +137,9 @@ def write_rollout_video(
   frames = np.asarray(frames)
   shown = pick_episodes(success[: frames.shape[1]], successes, failures)
   tiled = labelled_panels(frames, shown, success, lengths, panel)
-  imageio.mimsave(path, list(tiled), duration=1.0 / fps, loop=0)
+  # Encoded in memory and written through the path type, so an object-store path works too.
+  gif = imageio.mimwrite("<bytes>", list(tiled), format="GIF", duration=1.0 / fps, loop=0)
+  as_path(path).write_bytes(gif)
   return shown
 
 

@@ -19,3 +19,28 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault(
   "XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 )
+
+
+# Files that run for minutes, longest first. With `-n 2 --dist loadfile` the workers take files in
+# collection order, so starting these first leaves the short files to fill in at the end instead of
+# one long file running alone on one core while the other core idles.
+LONG_FILES = (
+  "test_eval.py",
+  "test_envs.py",
+  "test_multi_device.py",
+  "test_checkpoint.py",
+  "test_multi_process.py",
+  "test_maniskill_client.py",
+  "test_large_batch.py",
+  "test_policy.py",
+  "test_ablations.py",
+  "test_libero_command.py",
+  "test_train.py",
+  "test_token_pooling.py",
+  "test_libero_client.py",
+)
+
+
+def pytest_collection_modifyitems(session, config, items):
+  rank = {name: i for i, name in enumerate(LONG_FILES)}
+  items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))  # stable: the rest keep their order

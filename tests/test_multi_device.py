@@ -52,7 +52,7 @@ def micro(tmp_path_factory):
   return {"base": base, "config": tu.write_config(str(base), data), "cache": str(base / "jax_cache")}
 
 
-def _losses(micro, devices: int, stops: str) -> dict[str, dict[str, float]]:
+def _job(micro, devices: int, stops: str):
   code = CHILD.format(
     devices=devices,
     config=micro["config"],
@@ -60,19 +60,18 @@ def _losses(micro, devices: int, stops: str) -> dict[str, dict[str, float]]:
     workdir=str(micro["base"] / f"runs_{devices}"),
     stops=stops,
   )
-  proc = tu.run_python(code, tu.child_env(micro["cache"], devices=devices), timeout=900)
+  return code, tu.child_env(micro["cache"], devices=devices)
+
+
+def _losses(proc) -> dict[str, dict[str, float]]:
   line = next(l for l in proc.stdout.splitlines() if l.startswith("LOSSES "))
   return json.loads(line[len("LOSSES ") :])
 
 
-@pytest.fixture(scope="module")
-def one_device(micro):
-  return _losses(micro, 1, "4,")
-
-
-@pytest.mark.parametrize("devices, stops", [(8, "2, 4")])
-def test_every_method_trains_on_several_devices_with_the_one_device_losses(micro, one_device, devices, stops):
-  losses = _losses(micro, devices, stops)
+def test_every_method_trains_on_several_devices_with_the_one_device_losses(micro):
+  # The reference and the 8-device run are independent processes: run at once.
+  reference, sharded = tu.run_pythons([_job(micro, 1, "4,"), _job(micro, 8, "2, 4")], timeout=900)
+  one_device, losses = _losses(reference), _losses(sharded)
   for method in METHODS:
     assert sorted(losses[method], key=int) == ["1", "2", "3", "4"], (method, losses[method])
     for step, loss in one_device[method].items():

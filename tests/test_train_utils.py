@@ -100,20 +100,40 @@ def child_env(jax_cache: str, devices: int | None = None) -> dict[str, str]:
 
 def run_python(code: str, env: dict[str, str], timeout: float = 300) -> subprocess.CompletedProcess:
   """Runs `code` in a fresh interpreter at the repository root; raises with its output on failure."""
-  proc = subprocess.run(
-    [sys.executable, "-c", textwrap.dedent(code)],
-    cwd=ROOT,
-    env=env,
-    capture_output=True,
-    check=False,
-    text=True,
-    timeout=timeout,
-  )
-  if proc.returncode != 0:
-    raise AssertionError(
-      f"child failed (rc {proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-6000:]}"
+  return run_pythons([(code, env)], timeout)[0]
+
+
+def run_pythons(jobs, timeout: float = 300) -> list[subprocess.CompletedProcess]:
+  """Runs each (code, env) of `jobs` in its own fresh interpreter at the repository root, all at
+  once (a run that mostly compiles uses one core, so two at once finish in about the time of one
+  on two cores); raises with the output of the first that fails."""
+  procs = [
+    subprocess.Popen(
+      [sys.executable, "-c", textwrap.dedent(code)],
+      cwd=ROOT,
+      env=env,
+      stdout=subprocess.PIPE,
+      stderr=subprocess.PIPE,
+      text=True,
     )
-  return proc
+    for code, env in jobs
+  ]
+  done = []
+  try:
+    for proc in procs:
+      stdout, stderr = proc.communicate(timeout=timeout)
+      done.append(subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr))
+  finally:
+    for proc in procs:
+      if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+  for proc in done:
+    if proc.returncode != 0:
+      raise AssertionError(
+        f"child failed (rc {proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-6000:]}"
+      )
+  return done
 
 
 def train_command(config_path: str, workdir: str, *overrides: str) -> list[str]:

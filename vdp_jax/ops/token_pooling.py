@@ -367,12 +367,19 @@ def _softmax_pool_coverage_pallas_bwd(block_n, block_v, interpret, num_tokens, r
 _softmax_pool_coverage_pallas.defvjp(_softmax_pool_coverage_pallas_fwd, _softmax_pool_coverage_pallas_bwd)
 
 
-def _pallas_blocks(logits, features, block_n, block_v):
+def _pallas_setup(impl, logits, features, block_n, block_v, interpret):
+  """Validates the arguments of the public ops; for impl "pallas" returns (block_n, block_v,
+  interpret) with the defaults filled in, for "xla" None."""
+  if impl not in ("xla", "pallas"):
+    raise ValueError(f"impl must be 'xla' or 'pallas', got {impl!r}")
+  _check_shapes(logits, features)
+  if impl == "xla":
+    return None
   default_n, default_v = default_blocks(logits.shape[1], logits.shape[2])
   block_n = default_n if block_n is None else int(block_n)
   block_v = default_v if block_v is None else int(block_v)
   _check_shapes(logits, features, block_n, block_v)
-  return block_n, block_v
+  return block_n, block_v, bool(jax.default_backend() == "cpu" if interpret is None else interpret)
 
 
 def softmax_pool(logits, features, *, impl="pallas", block_n=None, block_v=None, interpret=None):
@@ -386,17 +393,11 @@ def softmax_pool(logits, features, *, impl="pallas", block_n=None, block_v=None,
     block_v: voxels per step of the streamed loops; must divide V (default ``default_blocks``).
     interpret: run the Pallas kernels in interpret mode; default: on when the backend is CPU.
   """
-  if impl not in ("xla", "pallas"):
-    raise ValueError(f"impl must be 'xla' or 'pallas', got {impl!r}")
-  _check_shapes(logits, features)
-  if impl == "xla":
+  setup = _pallas_setup(impl, logits, features, block_n, block_v, interpret)
+  if setup is None:
     return softmax_pool_reference(logits, features)
-  block_n, block_v = _pallas_blocks(logits, features, block_n, block_v)
-  if interpret is None:
-    interpret = jax.default_backend() == "cpu"
-  n = logits.shape[1]
-  pooled = _softmax_pool_pallas(_pad_tokens(logits, block_n), features, block_n, block_v, bool(interpret))
-  return pooled[:, :n]
+  block_n = setup[0]
+  return _softmax_pool_pallas(_pad_tokens(logits, block_n), features, *setup)[:, : logits.shape[1]]
 
 
 def softmax_pool_coverage(logits, features, *, impl="pallas", block_n=None, block_v=None, interpret=None):
@@ -413,16 +414,9 @@ def softmax_pool_coverage(logits, features, *, impl="pallas", block_n=None, bloc
     block_n, block_v: as for ``softmax_pool``.
     interpret: run the Pallas kernels in interpret mode; default: on when the backend is CPU.
   """
-  if impl not in ("xla", "pallas"):
-    raise ValueError(f"impl must be 'xla' or 'pallas', got {impl!r}")
-  _check_shapes(logits, features)
-  if impl == "xla":
+  setup = _pallas_setup(impl, logits, features, block_n, block_v, interpret)
+  if setup is None:
     return softmax_pool_coverage_reference(logits, features)
-  block_n, block_v = _pallas_blocks(logits, features, block_n, block_v)
-  if interpret is None:
-    interpret = jax.default_backend() == "cpu"
   n = logits.shape[1]
-  pooled, coverage = _softmax_pool_coverage_pallas(
-    _pad_tokens(logits, block_n), features, block_n, block_v, bool(interpret), n
-  )
+  pooled, coverage = _softmax_pool_coverage_pallas(_pad_tokens(logits, setup[0]), features, *setup, n)
   return pooled[:, :n], coverage

@@ -127,7 +127,7 @@ def test_focus_points_are_the_named_bodies(run):
       mocap = int(model.body_mocapid[body])
       expected = np.asarray(data.mocap_pos[:, mocap] if mocap >= 0 else data.xpos[:, body])
     np.testing.assert_allclose(points[:, p], expected, atol=1e-6, err_msg=f"{env.name}: {name}")
-  # The offsets README and vdp_jax/presets.py give for tokens.aux_tool_offset.
+  # The offsets vdp_jax/presets.py gives for tokens.aux_tool_offset.
   tool_ends = {"hook_cube": ("hook", (0.2, 0.04, 0.0)), "poke_cube": ("peg_tip", (0.119, 0.0, 0.0))}
   if env.name in tool_ends:
     from vdp_jax.models import tokens

@@ -9,7 +9,9 @@ Cube (PullCubeTool-v1) has no wrist camera (its robots have none), so it has the
 
     python -m vdp_jax.train --config=configs/maniskill.py:poke_cube --workdir=runs/ms_poke_cube
 
-Variants: poke_cube, place_sphere, hook_cube, stack_pyramid, insert_peg; ',tiny' / ',runlocal'.
+Variants: poke_cube, place_sphere, hook_cube, stack_pyramid, insert_peg; ',tiny' / ',runlocal', and
+',quickstart': the 2-core CPU recipe of configs/mjx.py's quickstart (presets.apply_cpu_recipe), so a
+ManiSkill3 table and an MJX table at that budget train the same models.
 """
 
 import ml_collections
@@ -45,10 +47,12 @@ TASKS = {
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-  """Locked config for `arg` = '<task>[,tiny|,runlocal]'."""
-  task, flags = presets.parse_variant(arg, set(TASKS))
+  """Locked config for `arg` = '<task>[,tiny|,runlocal|,quickstart]'."""
+  parts = [p.strip() for p in (arg or "").split(",") if p.strip()]
+  quickstart = "quickstart" in parts
+  task, flags = presets.parse_variant(",".join(p for p in parts if p != "quickstart"), set(TASKS))
   spec = TASKS[task]
-  c = presets.train_config("tiny" if "tiny" in flags else "paper")
+  c = presets.train_config("tiny" if ("tiny" in flags or quickstart) else "paper")
   c.name = f"maniskill_{task}"
   c.env_id = spec["env_id"]
   c.model.num_cameras = len(spec["cameras"])
@@ -58,6 +62,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.batch_size = 64
   c.total_steps = 60_000
   c.checkpoint.every = 5000
+  if quickstart:
+    presets.apply_cpu_recipe(c)
   if "runlocal" in flags:
     presets.apply_runlocal(c)
   c.lock()

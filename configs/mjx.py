@@ -56,24 +56,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.checkpoint.best_metric = f"eval/{task}/success_rate"
   c.checkpoint.best_mode = "max"
   if quickstart:
-    # Small enough for a 2-core CPU: 64x64 images, a 12^3 volume, a 4-block decoder.
-    c.model.image_hw = (64, 64)
-    # 12^3 (5.8 x 5.8 x 3.5 cm voxels; the cube is 4 cm) rather than 10^3 (7 cm): on Poke Cube
-    # at 3000 steps 20.3% against 6.2% on the same seed (RESULTS.md), for 1.3x the step's FLOPs.
-    c.model.volume.grid_shape = (12, 12, 12)
-    c.model.tokens.num_tokens = 16
-    c.model.decoder.width = 128
-    c.model.decoder.depth = 4
-    c.model.diffusion.num_train_steps = 100
-    c.batch_size = 16
-    c.total_steps = 2000
-    c.optim.lr = 1e-3
-    c.optim.warmup_steps = 200
-    c.data.num_workers = 2
-    c.data.augment = "shift"
-    c.data.shift_pad = 4
-    c.log_every = 50
-    c.checkpoint.every = 500
+    presets.apply_cpu_recipe(c)
     # No periodic evaluation: each one compiles an MJX rollout (minutes on 2 cores), and the
     # quickstart evaluates the final policy on 64 episodes beside the baselines anyway.
     c.eval.every = 0

@@ -65,6 +65,12 @@ vdp_jax.evaluate) is marked †. Every method of a seed is evaluated on the same
 the stage tables each method is paired with the first one episode by episode: episodes that only
 one of them wins, and the exact sign-test p of those (vdp_jax.eval.stats.paired_comparisons).
 
+Training where the accelerators are, evaluation where the simulator is: --stage=train trains
+every run and stops, and --export_to=DIR copies each trained run as a serving checkpoint (EMA
+weights, config, statistics: a quarter of a full checkpoint) to DIR under its workdir-relative
+path. Copy DIR's contents into the evaluating machine's --workdir; the same command there, without
+--stage, finds the final checkpoints and only evaluates (launch/gpu/train_for_eval.sh).
+
 --shard=k/n runs every n-th run from the k-th, so n processes (one per GPU, e.g.
 CUDA_VISIBLE_DEVICES=k) share one workdir; each one's outputs cover all runs finished so far,
 and a --summary_only call after all of them have finished writes the final table.
@@ -128,6 +134,19 @@ def build_parser() -> argparse.ArgumentParser:
   parser.add_argument(
     "--shard", default="0/1", help="k/n: run every n-th run from the k-th (n processes, e.g. one per GPU)"
   )
+  parser.add_argument(
+    "--stage",
+    choices=compare.STAGES,
+    default="all",
+    help="all: train and evaluate; train: train only (e.g. on a GPU host without the simulator)",
+  )
+  parser.add_argument(
+    "--export_to",
+    default=None,
+    help="with --stage=train: copy each trained run here as a serving checkpoint (EMA weights, config, "
+    "statistics) under its workdir-relative path; copied into another machine's --workdir, the same "
+    "command without --stage evaluates it there",
+  )
   parser.add_argument("--mode", choices=("local", "print", "count"), default="local")
   parser.add_argument("--launcher", default="", help="prefix of printed train commands (--mode=print)")
   parser.add_argument(
@@ -190,7 +209,12 @@ def main(argv: Sequence[str] | None = None, runner: runners.Runner | None = None
     cache = os.path.join(workdir, "jax_cache") if args.jax_cache is None else args.jax_cache
     with runners.forwarding_sigterm():
       records = compare.run_local(
-        plan, runner or runners.subprocess_runner(cache), shard=shard, summary_name=name
+        plan,
+        runner or runners.subprocess_runner(cache),
+        shard=shard,
+        summary_name=name,
+        stage=args.stage,
+        export_to=os.path.abspath(args.export_to) if args.export_to else None,
       )
   except ValueError as err:
     parser.error(str(err))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import pathlib
 import signal
 import subprocess
 import sys
@@ -324,6 +325,19 @@ def test_load_policy_restores_parameters_only_and_names_bad_directories(tmp_path
   _, raw, _ = checkpoint.load_policy(tmp_path / "run" / "checkpoints" / "7", use_ema=False)  # one step's dir
   for a, b in zip(jax.tree.leaves(raw), jax.tree.leaves(params)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+  # The exported serving checkpoint holds the EMA parameters alone and loads the same way.
+  exported = checkpoint.export_policy(tmp_path / "run" / "checkpoints", tmp_path / "export")
+  assert exported == tmp_path / "export" / "7"
+  with ocp.PyTreeCheckpointer() as reader:
+    assert set(reader.metadata(exported / "state").item_metadata.tree) == {"ema_params"}
+  size = lambda d: sum(f.stat().st_size for f in pathlib.Path(d).rglob("*") if f.is_file())  # noqa: E731
+  assert size(exported) < 0.4 * size(tmp_path / "run" / "checkpoints" / "7")
+  again, got_exported, exported_config = checkpoint.load_policy(tmp_path / "export", step=7)
+  assert again.norm_stats == stats and exported_config.to_dict() == saved_config.to_dict()
+  for a, b in zip(jax.tree.leaves(got_exported), jax.tree.leaves(ema)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  assert checkpoint.read_config(tmp_path / "export")[2] == 7
 
   with pytest.raises(FileNotFoundError, match="does not exist"):
     checkpoint.load_policy(tmp_path / "nowhere")

@@ -851,3 +851,77 @@ def test_bad_summary_names_are_refused(tmp_path, capsys, name):
   with pytest.raises(SystemExit):
     compare_cli.main([f"--workdir={tmp_path}", "--summary_only", f"--summary_name={name}"])
   assert "--summary_name" in capsys.readouterr().err
+
+
+class CheckpointingRunner(FakeRunner):
+  """FakeRunner whose training writes a real checkpoint (a tiny policy, AdamW-like state)."""
+
+  def __call__(self, argv, log_path):
+    if argv[2] != "vdp_jax.train":
+      return super().__call__(argv, log_path)
+    import jax
+    import policy_reference
+
+    from vdp_jax import checkpoint, presets
+    from vdp_jax.models import make_policy
+
+    flag = {a.split("=", 1)[0]: a.split("=", 1)[1] for a in argv if a.startswith("--")}
+    self.calls.append(("train", os.path.relpath(flag["--workdir"], flag["--workdir"].rsplit("/runs/", 1)[0] + "/runs")))
+    config = presets.train_config("tiny")
+    params = policy_reference.params_for(make_policy(config.model))
+    state = {"params": params, "opt_state": [params, params], "ema_params": jax.tree.map(lambda x: 2 * x, params)}
+    writer = checkpoint.Checkpointer(os.path.join(flag["--workdir"], "checkpoints"), keep_best=0, async_save=False)
+    stats = {"action": {"min": [-1.0] * 7, "max": [1.0] * 7}, "state": {"min": [0.0] * 8, "max": [1.0] * 8}}
+    writer.save(int(flag["--config.total_steps"]), state, config, stats)
+    writer.close()
+    with open(os.path.join(flag["--workdir"], "metrics.jsonl"), "w") as f:
+      f.write('{"step": 3, "train/loss": 0.5}\n')
+    return 0
+
+
+def test_train_stage_exports_serving_checkpoints_that_another_workdir_only_evaluates(tmp_path):
+  """--stage=train trains and stops; --export_to holds each run's EMA weights under its relative
+  path; copied into another workdir, the same plan there evaluates without training."""
+  import shutil
+
+  import jax
+  import numpy as np
+
+  from vdp_jax import checkpoint
+
+  args = (compare.parse_methods("volumedp,bc"), ["poke_cube"], [0])
+  here, there, export = tmp_path / "gpu", tmp_path / "laptop", tmp_path / "export"
+  plan = compare.build_plan(*args, str(here), variant="tiny", steps=3)
+  runner = CheckpointingRunner()
+  records = compare.run_local(plan, runner, log=lambda _: None, stage="train", export_to=str(export))
+  assert runner.calls == [("collect", "poke_cube"), ("train", "volumedp/poke_cube/seed0"), ("train", "bc/poke_cube/seed0")]
+  assert [r["status"] for r in records] == ["pending", "pending"]
+  for point in plan.points:
+    result = json.loads((here / os.path.relpath(point["run_dir"], here) / "compare_result.json").read_text())
+    assert result["status"] == "trained" and result["train_seconds"] >= 0
+  exported = export / "runs/bc/poke_cube/seed0"
+  assert sorted(p.name for p in exported.iterdir()) == [
+    "checkpoints", "compare_point.json", "compare_result.json", "metrics.jsonl"
+  ]
+  _, ema, _ = checkpoint.load_policy(here / "runs/bc/poke_cube/seed0/checkpoints")
+  _, served, _ = checkpoint.load_policy(exported / "checkpoints", step=3)
+  for a, b in zip(jax.tree.leaves(served), jax.tree.leaves(ema)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  # A second train-stage call finds the checkpoints: no training, the exports again.
+  runner = CheckpointingRunner()
+  compare.run_local(plan, runner, log=lambda _: None, stage="train")
+  assert runner.calls == []
+
+  shutil.copytree(export, there)
+  (there / "data" / "poke_cube_32px_100ep").mkdir(parents=True)
+  runner = CheckpointingRunner()
+  records = compare.run_local(compare.build_plan(*args, str(there), variant="tiny", steps=3), runner, log=lambda _: None)
+  assert runner.calls == [("evaluate", "volumedp/poke_cube/seed0"), ("evaluate", "bc/poke_cube/seed0")]
+  assert [r["status"] for r in records] == ["done", "done"]
+  result = json.loads((there / "runs/bc/poke_cube/seed0/compare_result.json").read_text())
+  assert result["status"] == "done" and "train_seconds" in result and "eval_seconds" in result
+
+  with pytest.raises(ValueError, match="export_to applies to stage 'train'"):
+    compare.run_local(plan, FakeRunner(), log=lambda _: None, export_to=str(export))
+  with pytest.raises(ValueError, match="stage 'eval'"):
+    compare.run_local(plan, FakeRunner(), log=lambda _: None, stage="eval")

@@ -309,6 +309,28 @@ def load_policy(directory: str | os.PathLike, step: int | None = None, use_ema: 
   return policy, restored[name], config
 
 
+def export_policy(directory: str | os.PathLike, out: str | os.PathLike, step: int | None = None) -> epath.Path:
+  """Writes the serving part of a checkpoint to `out`: the EMA parameters (the raw ones where it
+  holds no EMA copy), the config and the normalisation statistics, as a checkpoint of the same
+  layout (`<out>/<step>`), without the raw parameters and the optimiser state, which with AdamW
+  are three quarters of the bytes. ``load_policy(out)`` and ``read_config(out)`` read it as they
+  read the original; training cannot resume from it.
+
+  Use: train where the accelerators are, evaluate where the simulator is (launch/compare.py
+  ``--stage=train --export_to``).
+
+  Returns the directory of the exported step.
+  """
+  _, norm_stats, step = read_config(directory, step)
+  _, params, config = load_policy(directory, step)
+  writer = Checkpointer(out, every=1, keep=1, keep_best=0, async_save=False)
+  try:
+    writer.save(step, {"ema_params": params}, config, norm_stats)
+  finally:
+    writer.close()
+  return as_path(out) / str(step)
+
+
 class PreemptionGuard:
   """Turns SIGTERM and SIGINT (Ctrl-C) into a flag the training loop polls; a second one exits at once.
 

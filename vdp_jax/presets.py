@@ -257,6 +257,31 @@ def parse_variant(arg: str | None, known: set[str]) -> tuple[str, set[str]]:
   return name, flags
 
 
+def apply_cpu_recipe(c: ml_collections.ConfigDict) -> None:
+  """The 2-core CPU recipe of the quickstart and of the CPU-budget Table II runs (RESULTS.md), on a
+  `train_config("tiny")`: 64x64 images, a 12^3 volume, 16 tokens, a 4-block width-128 decoder,
+  batch 16, 2000 steps at lr 1e-3 after 200 warm-up steps, shift augmentation. The MJX and the
+  ManiSkill3 configs share it, so the two backends' tables train the same models.
+
+  12^3 voxels rather than 10^3: on MJX Poke Cube at 3000 steps 20.3% against 6.2% on the same seed
+  (RESULTS.md), for 1.3x the step's FLOPs."""
+  c.model.image_hw = (64, 64)
+  c.model.volume.grid_shape = (12, 12, 12)
+  c.model.tokens.num_tokens = 16
+  c.model.decoder.width = 128
+  c.model.decoder.depth = 4
+  c.model.diffusion.num_train_steps = 100
+  c.batch_size = 16
+  c.total_steps = 2000
+  c.optim.lr = 1e-3
+  c.optim.warmup_steps = 200
+  c.data.num_workers = 2
+  c.data.augment = "shift"
+  c.data.shift_pad = 4
+  c.log_every = 50
+  c.checkpoint.every = 500
+
+
 def apply_runlocal(c: ml_collections.ConfigDict) -> None:
   """Shrinks a run to a CPU smoke test: few steps, small batches, frequent logs and saves."""
   c.batch_size = 4

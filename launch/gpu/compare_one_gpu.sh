@@ -32,6 +32,9 @@ set -u
 SEEDS=${SEEDS:-0}
 PY=${PY:-python3}; STEPS=${STEPS:-2000}; TRAIN_S=${TRAIN_S:-470}; EVAL_EP=${EVAL_EP:-64}; EP=${EP:-100}
 W=${W:-/tmp/cmp}; OUT=${OUT:-runs/compare_gpu}; mkdir -p "$W/data" "$OUT"; L=$OUT/log.txt
+VARIANT=${VARIANT:-quickstart}
+# EXTRA: further compare.py arguments, split on spaces, e.g. "--set eval.episode_length=0".
+read -r -a EXTRA_ARGS <<< "${EXTRA:-}"
 METHODS=${METHODS:-"volumedp,dit_block_policy,dp_small=diffusion_policy;model.unet.down_dims=(64,128,256)"}
 read -r -a TASKS <<< "${TASKS:-poke_cube place_sphere hook_cube stack_pyramid insert_peg}"
 # The package runs from this checkout uninstalled: the repository root is on the import path.
@@ -50,8 +53,8 @@ snap() { (cd "$W" && tar czf "$OUT/runs.tgz" --exclude='*.gif' --ignore-failed-r
   runs/*/*/*/eval_final runs/*/*/*/compare_result.json runs/*/*/*/metrics.jsonl 2>/dev/null); }
 (while sleep 40; do snap; done) &
 SNAP=$!
-CMP=($PY launch/compare.py --workdir="$W" --variant=quickstart --steps="$STEPS" --seeds="$SEEDS" --episodes="$EP" --tasks="$(IFS=,; echo "${TASKS[*]}")"
-     --eval_episodes="$EVAL_EP" --set=eval.every=0 "--methods=$METHODS")
+CMP=($PY launch/compare.py --workdir="$W" --variant="$VARIANT" --steps="$STEPS" --seeds="$SEEDS" --episodes="$EP" --tasks="$(IFS=,; echo "${TASKS[*]}")"
+     --eval_episodes="$EVAL_EP" --set=eval.every=0 "--methods=$METHODS" "${EXTRA_ARGS[@]}")
 runs=$("${CMP[@]}" --mode=count 2>> "$L") || { echo "compare.py --mode=count failed" >> "$L"; kill "$SNAP"; exit 1; }
 PIDS=()
 for k in $(seq 0 $((runs - 1))); do

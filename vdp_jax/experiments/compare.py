@@ -500,9 +500,41 @@ def final_checkpoint(point: Mapping[str, Any]) -> str:
   return os.path.join(point["run_dir"], "checkpoints", str(point["total_steps"]))
 
 
-def run_point(point: dict[str, Any], runner: Runner, log: Callable[[str], None] = print) -> dict[str, Any]:
-  """Trains (unless its final checkpoint exists) and evaluates (unless its report exists) one run;
-  writes compare_result.json; returns its record."""
+STAGES = ("all", "train")
+
+
+def export_run(point: Mapping[str, Any], export_to: str, workdir: str) -> str:
+  """Copies a trained run to `export_to` under the same relative path as in `workdir`: its final
+  checkpoint as a serving checkpoint (checkpoint.export_policy: EMA parameters, config,
+  statistics), compare_point.json, compare_result.json and metrics.jsonl. Copied into another
+  machine's workdir, the same compare command there evaluates it without training."""
+  from vdp_jax import checkpoint  # pylint: disable=import-outside-toplevel  (jax, orbax: only here)
+
+  relative = os.path.relpath(point["run_dir"], workdir)
+  if relative.startswith(".."):
+    raise ValueError(f"run directory {point['run_dir']} is outside the workdir {workdir}")
+  target = os.path.join(export_to, relative)
+  checkpoint.export_policy(
+    os.path.join(point["run_dir"], "checkpoints"), os.path.join(target, "checkpoints"), point["total_steps"]
+  )
+  for name in ("compare_point.json", "compare_result.json", "metrics.jsonl"):
+    source = as_path(point["run_dir"]) / name
+    if source.exists():
+      source.copy(as_path(target) / name, overwrite=True)
+  return target
+
+
+def run_point(
+  point: dict[str, Any],
+  runner: Runner,
+  log: Callable[[str], None] = print,
+  stage: str = "all",
+) -> dict[str, Any]:
+  """Trains (unless its final checkpoint exists) and, with stage "all", evaluates (unless its
+  report exists) one run; writes compare_result.json (status "trained" after stage "train");
+  returns its record."""
+  if stage not in STAGES:
+    raise ValueError(f"stage {stage!r}: expected one of {list(STAGES)}")
   directory = point["run_dir"]
   as_path(directory).mkdir(parents=True, exist_ok=True)
   artifacts.write_json(
@@ -531,6 +563,9 @@ def run_point(point: dict[str, Any], runner: Runner, log: Callable[[str], None] 
           f"vdp_jax.train stopped without a checkpoint at step {point['total_steps']} (signal or "
           f"stop_at_step? see {directory}/train.log); a re-run resumes it",
         )
+    if stage == "train":
+      artifacts.write_json(result_path, {**result, "status": "trained"})
+      return read_run(directory, point["method"], point["task"], point["seed"])
     log(f"  evaluate: {shlex.join(point['eval_argv'][1:])}")
     t0 = time.time()
     rc = runner(point["eval_argv"], os.path.join(directory, "eval.log"))
@@ -560,13 +595,21 @@ def run_local(
   log: Callable[[str], None] = print,
   shard: tuple[int, int] = (0, 1),
   summary_name: str = "compare",
+  stage: str = "all",
+  export_to: str | None = None,
 ) -> list[dict]:
   """Task by task: collect its demonstrations once, then every method x seed; a failure is
   recorded and the next run goes on; the outputs are rewritten after every run.
 
   With `shard` = (k, n) only `shard_points` run (n processes, e.g. one per GPU, share the
   workdir); the outputs still cover every run of the plan, read from the run directories.
+  With `stage` "train" the runs are trained and not evaluated, and `export_to` (if given)
+  receives each trained run (`export_run`) for evaluation elsewhere.
   Returns the records of every run of the plan."""
+  if stage not in STAGES:
+    raise ValueError(f"stage {stage!r}: expected one of {list(STAGES)}")
+  if export_to and stage != "train":
+    raise ValueError("export_to applies to stage 'train' (the trained runs are exported for evaluation elsewhere)")
   runner = runner or subprocess_runner()
   check_existing_points(plan)
   as_path(plan.workdir).mkdir(parents=True, exist_ok=True)
@@ -598,7 +641,10 @@ def run_local(
           {"status": "failed", "stage": "collect", "reason": bad_data[point["data_dir"]]},
         )
       else:
-        run_point(point, runner, log)
+        run_point(point, runner, log, stage=stage)
+        trained = (artifacts.read_json(os.path.join(point["run_dir"], "compare_result.json")) or {}).get("status")
+        if export_to and trained == "trained":
+          log(f"  exported to {export_run(point, export_to, plan.workdir)}")
       # Table and JSON after every run (the plot at the end; --summary_only redraws it after a crash).
       report.write_compare_outputs(
         plan.workdir,

@@ -226,6 +226,16 @@ def main(argv: Sequence[str] | None = None, runner: runners.Runner | None = None
     return 128 + int(runners.stop_signal())
   with open(os.path.join(plan.workdir, f"{name}.md"), encoding="utf-8") as f:
     print(f.read())
+  if args.stage == "train":
+    points = compare.shard_points(plan, shard)
+    untrained = [p for p in points if not os.path.isdir(compare.final_checkpoint(p)) and not os.path.exists(p["report"])]
+    print(
+      f"{len(points) - len(untrained)}/{len(points)} runs of this call trained in {time.time() - t0:.0f}s"
+      f"{f', exported to {args.export_to}' if args.export_to else ''}; outputs in {plan.workdir}"
+    )
+    for p in untrained:
+      print(f"  {p['method']}/{p['task']}/seed{p['seed']}: not trained (see {p['run_dir']}/train.log)")
+    return 1 if untrained else 0
   mine = {p["run_dir"] for p in compare.shard_points(plan, shard)}
   failed = [r for r in records if r["status"] != "done" and r["run_dir"] in mine]
   print(

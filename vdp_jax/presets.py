@@ -14,6 +14,12 @@ import ml_collections
 from vdp_jax import workspaces
 
 
+# Model fields that choose how the model is computed, not what it computes: the same parameters
+# and the same values (tests/test_deformable_pallas.py, tests/test_token_pooling.py), so a run may
+# resume with another choice, e.g. continue on a GPU with the Pallas kernels.
+IMPLEMENTATION_FIELDS = ("model.volume.sampler", "model.volume.remat", "model.tokens.pooling")
+
+
 def model_config(size: str = "paper") -> ml_collections.ConfigDict:
   """VolumeDP model fields; every size is a config field (paper Sec. III, IV-A)."""
   c = ml_collections.ConfigDict()

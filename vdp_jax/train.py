@@ -32,7 +32,7 @@ import ml_collections
 import numpy as np
 
 from vdp_jax import checkpoint as checkpoint_lib
-from vdp_jax import geometry, trainer
+from vdp_jax import geometry, presets, trainer
 from vdp_jax import sharding as sharding_lib
 from vdp_jax.data import loader as loader_lib
 from vdp_jax.data import rlds, schema, transforms
@@ -335,10 +335,16 @@ def check_same_model(saved: ml_collections.ConfigDict, config: ml_collections.Co
   """Raises ResumeError naming the config.model fields that differ from the run's saved config.
 
   Fields only one side has (a model option added to the code since the run started) are warned
-  about, not refused: the restore then tells whether the parameters still fit."""
+  about, not refused: the restore then tells whether the parameters still fit. A changed
+  implementation choice (presets.IMPLEMENTATION_FIELDS: the sampler, remat, the pooling kernels)
+  computes the same model, and is logged, not refused."""
   changed, one_side = checkpoint_lib.config_changes(
     saved.to_dict().get("model", {}), json.loads(config.model.to_json_best_effort()), "model"
   )
+  switched = [c for c in changed if c.split(":", 1)[0] in presets.IMPLEMENTATION_FIELDS]
+  changed = [c for c in changed if c not in switched]
+  for line in switched:
+    log.info("resuming with another implementation of the same model (saved -> now): %s", line)
   if changed:
     raise checkpoint_lib.ResumeError(
       f"the run in {where} was trained with a different model; config fields (saved -> now): "

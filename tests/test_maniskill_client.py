@@ -263,3 +263,44 @@ def test_two_episodes_through_the_server(client_python, demo, tmp_path):
   record = compare.read_run(str(workdir), "volumedp", "poke_cube", 0)
   assert record["status"] == "done" and record["episode_success"] == report["success"]
   assert record["eval_seed"] == 500 and set(record["episode_subgoals"]) == set(report["subgoals_reached"])
+
+
+# Resets every Table II task in the client environment and reports each actor's centre range.
+ACTOR_RANGES = """
+import json, sys
+import gymnasium as gym, mani_skill.envs  # noqa: F401
+out = {}
+for env_id in sys.argv[1].split(","):
+  env = gym.make(env_id, obs_mode="state", control_mode="pd_ee_delta_pose")
+  ranges = {}
+  for seed in range(int(sys.argv[2])):
+    env.reset(seed=seed)
+    for name, actor in env.unwrapped.scene.actors.items():
+      if "table" in name or name == "ground":
+        continue
+      p = actor.pose.p.cpu().numpy().reshape(-1, 3)[0].tolist()
+      lo, hi = ranges.get(name, (p, p))
+      ranges[name] = ([min(a, b) for a, b in zip(lo, p)], [max(a, b) for a, b in zip(hi, p)])
+  out[env_id] = ranges
+  env.close()
+print(json.dumps(out))
+"""
+
+
+def test_volume_bounds_hold_every_object_over_resets(client_python):
+  """vdp_jax.workspaces.MANISKILL_TASKS: over 20 reset seeds, the centre of every object, goal and
+  tool of the five tasks lies at least 3 cm inside the task's volume box (in z: above its floor,
+  which is 2 cm below the table surface, and 3 cm below its top)."""
+  from vdp_jax import workspaces
+
+  env_ids = list(tasks.TASKS)
+  ranges = json.loads(ok(run_client(client_python, ACTOR_RANGES, ",".join(env_ids), "20")).splitlines()[-1])
+  assert set(ranges) == set(env_ids)
+  for env_id, actors in ranges.items():
+    lo, hi = (np.asarray(b) for b in workspaces.MANISKILL_TASKS[env_id])
+    assert actors, env_id
+    for name, (a_lo, a_hi) in actors.items():
+      below = np.array([0.03, 0.03, 0.0])
+      assert np.all(np.asarray(a_lo) >= lo + below) and np.all(np.asarray(a_hi) <= hi - 0.03), (
+        f"{env_id} {name}: centres in {a_lo} .. {a_hi}, box {lo.tolist()} .. {hi.tolist()}"
+      )

@@ -47,16 +47,20 @@ LIBERO_SUITES: dict[str, Bounds] = {
 # --------------------------------------------------------------------------- ManiSkill3
 
 # ManiSkill3 world coordinates. The table-top scenes put the table surface at z = 0 with the
-# robot base at x = -0.615; the tasks spawn objects and goals within ~0.2 m of the origin. Each
-# box spans the spawn region of the objects, goals and tools plus the end effector's approach
-# height, 0.4-0.5 m per side (~1 cm voxels at 40 per axis). Tool tasks (poke, hook) extend
-# towards the robot (-x), where the tool is grasped. Keyed by env_id (the paper's Table II tasks).
+# robot base at x = -0.615. Each box spans the reset positions of the task's objects, goals and
+# tools (the centres over reset seeds, with at least 3 cm to spare: tests/test_maniskill_client.py
+# resets every task and checks it) and the end effector's range in the motion-planning
+# demonstrations. Keyed by env_id (the paper's Table II tasks).
 MANISKILL_TASKS: dict[str, Bounds] = {
-  "PokeCube-v1": ((-0.35, -0.25, -0.02), (0.15, 0.25, 0.38)),  # peg grasped near the robot, cube ahead
-  "PlaceSphere-v1": ((-0.20, -0.20, -0.02), (0.20, 0.20, 0.38)),  # sphere and bin both within 0.2 m
-  "PullCubeTool-v1": ((-0.35, -0.25, -0.02), (0.25, 0.25, 0.38)),  # L tool near the robot, cube pulled back
-  "StackPyramid-v1": ((-0.20, -0.20, -0.02), (0.20, 0.20, 0.38)),  # three cubes, top cube lifted ~0.1 m
-  "PegInsertionSide-v1": ((-0.25, -0.25, -0.02), (0.25, 0.25, 0.38)),  # peg and box with its side hole
+  # peg x in [-0.1, 0.1] (0.24 m long), cube 0.22 m ahead of it, goal 0.1 m beyond the cube:
+  # x in [-0.22, 0.46]; end effector z <= 0.21.
+  "PokeCube-v1": ((-0.25, -0.25, -0.02), (0.50, 0.25, 0.30)),
+  "PlaceSphere-v1": ((-0.20, -0.20, -0.02), (0.20, 0.20, 0.38)),  # sphere and bin both within 0.1 m
+  # L tool at x in [-0.29, -0.10], y in [-0.27, -0.10]; cube at x in [0.07, 0.25], y in [-0.25, 0]
+  "PullCubeTool-v1": ((-0.40, -0.35, -0.02), (0.35, 0.15, 0.38)),
+  "StackPyramid-v1": ((-0.20, -0.25, -0.02), (0.20, 0.25, 0.38)),  # cubes within 0.2 m in y
+  # peg at y in [-0.30, -0.05], box with the hole at y in [0.21, 0.40], z up to 0.12
+  "PegInsertionSide-v1": ((-0.25, -0.35, -0.02), (0.25, 0.45, 0.38)),
 }
 # Other ManiSkill3 table-top tasks: the central 0.8 m of the table up to 0.5 m above it.
 MANISKILL_TABLE: Bounds = ((-0.40, -0.40, 0.0), (0.40, 0.40, 0.50))

@@ -97,7 +97,7 @@ def test_libero_suite_from_names(names, suite):
 
 
 def test_maniskill_bounds_by_env_id():
-  assert workspaces.maniskill_bounds("PokeCube-v1") == ((-0.35, -0.25, -0.02), (0.15, 0.25, 0.38))
+  assert workspaces.maniskill_bounds("PokeCube-v1") == ((-0.25, -0.25, -0.02), (0.50, 0.25, 0.30))
   assert workspaces.maniskill_bounds("PickCube-v1") == workspaces.MANISKILL_TABLE
 
 

@@ -25,10 +25,13 @@ TASKS = {
   "poke_cube": {
     "env_id": "PokeCube-v1",
     "cameras": ("base_camera",),
+    # The env's boolean info flags in the order an episode reaches them (reports and tables).
+    "stages": ("is_peg_grasped", "is_peg_cube_fit", "is_cube_placed"),
   },
   "place_sphere": {
     "env_id": "PlaceSphere-v1",
     "cameras": ("base_camera",),
+    "stages": ("is_obj_grasped", "is_obj_on_bin", "is_obj_static"),
   },
   "hook_cube": {
     "env_id": "PullCubeTool-v1",

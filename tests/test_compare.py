@@ -925,3 +925,30 @@ def test_train_stage_exports_serving_checkpoints_that_another_workdir_only_evalu
     compare.run_local(plan, FakeRunner(), log=lambda _: None, export_to=str(export))
   with pytest.raises(ValueError, match="stage 'eval'"):
     compare.run_local(plan, FakeRunner(), log=lambda _: None, stage="eval")
+
+
+def test_maniskill_stages_in_task_order_and_the_caption_names_the_backend(tmp_path):
+  """The ManiSkill client reports its env's flags alphabetically; tables list them in the order an
+  episode reaches them (configs/maniskill.py), MJX stage names keep their own order, and the caption
+  names the backend's tasks."""
+  flags = ["is_cube_placed", "is_peg_cube_fit", "is_peg_grasped", "other_flag"]
+  assert compare.stage_order("poke_cube", flags) == ["is_peg_grasped", "is_peg_cube_fit", "is_cube_placed", "other_flag"]
+  assert compare.stage_order("poke_cube", ["cube_pushed_2cm", "cube_halfway"]) == ["cube_pushed_2cm", "cube_halfway"]
+  run = tmp_path / "runs" / "volumedp" / "poke_cube" / "seed0"
+  _write(
+    str(run / "eval_final" / "poke_cube_volumedp.json"),
+    {
+      "success_rate": 0.5, "episodes": 2, "errors": [], "success": [True, False],
+      "subgoal_rates": {f: 0.5 for f in flags[:3]},
+      "subgoals_reached": {f: [True, False] for f in flags[:3]},
+    },
+  )
+  record = compare.read_run(str(run), "volumedp", "poke_cube", 0)
+  assert list(record["subgoal_rates"]) == list(record["episode_subgoals"]) == flags[2::-1]
+  methods = compare.parse_methods("volumedp")
+  text = report.write_compare_outputs(str(tmp_path), [record], methods, ["poke_cube"], [0], {"backend": "maniskill"})
+  assert text.startswith("Success rate (%) on the ManiSkill3 tasks:")
+  assert "| Method | is_peg_grasped | is_peg_cube_fit | is_cube_placed | success |" in text
+  assert report.write_compare_outputs(str(tmp_path), [record], methods, ["poke_cube"], [0]).startswith(
+    "Success rate (%) on the MJX tasks:"
+  )

@@ -199,6 +199,7 @@ def compare_markdown(
   episodes: Sequence[int] = (),
   pairs: Sequence[Mapping[str, Any]] = (),
   funnel: Mapping[str, Any] | None = None,
+  suite: str = "the MJX tasks",
 ) -> str:
   """Table II of the paper from `stats.aggregate`: rows = methods, columns = tasks + Average,
   caption and footnotes; the stage tables, the stage funnel (`stats.stage_funnel`) and the paired
@@ -208,7 +209,7 @@ def compare_markdown(
   episode_text = "/".join(str(e) for e in sorted(set(episodes))) or "?"
   lines = [
     (
-      f"Success rate (%) on the MJX tasks: mean ± std over seeds {', '.join(map(str, seeds))} (sample "
+      f"Success rate (%) on {suite}: mean ± std over seeds {', '.join(map(str, seeds))} (sample "
       f"std, none with one seed), {episode_text} evaluation episodes per run. Average: the mean of the "
       "task means. The best of each column is bold."
     ),
@@ -245,7 +246,9 @@ def compare_markdown(
   return "\n".join(lines) + "\n"
 
 
-def compare_figure(summary: Mapping[str, Any], methods: Sequence[Method], tasks: Sequence[str]):
+def compare_figure(
+  summary: Mapping[str, Any], methods: Sequence[Method], tasks: Sequence[str], suite: str = "the MJX tasks"
+):
   """Grouped bars (one group per task and the average, one bar per method), std error bars, and
   each finished seed's rate as a black dot on its bar (with a handful of seeds the spread is
   better seen than summarised); a cell without a finished seed is written as 'failed' or left
@@ -293,7 +296,7 @@ def compare_figure(summary: Mapping[str, Any], methods: Sequence[Method], tasks:
   handles = [Patch(color=f"C{i % 10}", label=m.label) for i, m in enumerate(methods)]
   handles.append(Line2D([], [], marker="o", linestyle="", markersize=3, color="black", label="one seed"))
   ax.legend(handles=handles, fontsize=8)
-  ax.set_title("MJX tasks: mean ± std over seeds")
+  ax.set_title(f"{suite[0].upper()}{suite[1:]}: mean ± std over seeds")
   fig.tight_layout()
   return fig
 
@@ -344,6 +347,10 @@ def stage_figure(summary: Mapping[str, Any], methods: Sequence[Method], tasks: S
   return fig
 
 
+# What a compare backend's tasks are, for captions and titles.
+SUITES = {"mjx": "the MJX tasks", "maniskill": "the ManiSkill3 tasks"}
+
+
 def write_compare_outputs(
   workdir: str,
   records: list[dict[str, Any]],
@@ -361,11 +368,12 @@ def write_compare_outputs(
   episodes = [r["episodes"] for r in records if r["status"] == "done" and r.get("episodes")]
   pairs = stats.paired_comparisons(records, names, tasks)
   funnel = stats.stage_funnel(records, names, tasks)
-  table = compare_markdown(summary, methods, tasks, seeds, episodes, pairs, funnel)
+  suite = SUITES.get((settings or {}).get("backend", "mjx"), SUITES["mjx"])
+  table = compare_markdown(summary, methods, tasks, seeds, episodes, pairs, funnel, suite)
   as_path(workdir).mkdir(parents=True, exist_ok=True)
   (as_path(workdir) / f"{name}.md").write_text(table, encoding="utf-8")
   if plot:
-    save_figure(compare_figure(summary, methods, tasks), os.path.join(workdir, f"{name}.png"))
+    save_figure(compare_figure(summary, methods, tasks, suite), os.path.join(workdir, f"{name}.png"))
     stages = stage_figure(summary, methods, tasks)
     if stages is not None:
       save_figure(stages, os.path.join(workdir, f"{name}_stages.png"))

@@ -434,6 +434,15 @@ def build_plan(
 
 
 # ----------------------------------------------------------------------------- run records
+def stage_order(task: str, names: Iterable[str]) -> list[str]:
+  """`names` (a report's stage flags) in the order an episode reaches them where the ManiSkill3
+  task declares one (configs/maniskill.py TASKS[task]["stages"]; the client reports its env's
+  flags alphabetically), else as given (the MJX envs report theirs in order)."""
+  names = list(names)
+  declared = [s for s in maniskill_configs.TASKS.get(task, {}).get("stages", ()) if s in names]
+  return declared + [s for s in names if s not in declared]
+
+
 def read_run(directory: str, method: str, task: str, seed: int) -> dict[str, Any]:
   """The record of one run from its directory: status done | failed | pending, and its numbers."""
   result = artifacts.read_json(os.path.join(directory, "compare_result.json")) or {}
@@ -461,13 +470,16 @@ def read_run(directory: str, method: str, task: str, seed: int) -> dict[str, Any
       episodes=evaluation.get("episodes"),
       mean_length=evaluation.get("mean_length"),
       errors=list(evaluation.get("errors", [])),
-      subgoal_rates=dict(evaluation.get("subgoal_rates", {})),
+      subgoal_rates={
+        stage: evaluation["subgoal_rates"][stage]
+        for stage in stage_order(task, evaluation.get("subgoal_rates") or {})
+      },
       # Per-episode outcomes and the reset seed: runs that share them played the same resets,
       # so they can be compared episode by episode (paired_comparisons).
       episode_success=[bool(x) for x in evaluation.get("success", [])],
       episode_subgoals={
-        stage: [bool(x) for x in reached]
-        for stage, reached in (evaluation.get("subgoals_reached") or {}).items()
+        stage: [bool(x) for x in evaluation["subgoals_reached"][stage]]
+        for stage in stage_order(task, evaluation.get("subgoals_reached") or {})
       },
       eval_seed=evaluation.get("seed"),
     )

@@ -907,7 +907,7 @@ def test_train_stage_exports_serving_checkpoints_that_another_workdir_only_evalu
   _, served, _ = checkpoint.load_policy(exported / "checkpoints", step=3)
   for a, b in zip(jax.tree.leaves(served), jax.tree.leaves(ema)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-  # A second train-stage call finds the checkpoints: no training, the exports again.
+  # A second train-stage call finds the final checkpoints and trains nothing.
   runner = CheckpointingRunner()
   compare.run_local(plan, runner, log=lambda _: None, stage="train")
   assert runner.calls == []

@@ -654,8 +654,7 @@ def run_local(
         )
       else:
         run_point(point, runner, log, stage=stage)
-        trained = (artifacts.read_json(os.path.join(point["run_dir"], "compare_result.json")) or {}).get("status")
-        if export_to and trained == "trained":
+        if export_to and os.path.isdir(final_checkpoint(point)):
           log(f"  exported to {export_run(point, export_to, plan.workdir)}")
       # Table and JSON after every run (the plot at the end; --summary_only redraws it after a crash).
       report.write_compare_outputs(

@@ -21,7 +21,7 @@ from vdp_jax.data import rlds
 REPO = pathlib.Path(__file__).resolve().parents[1]
 INSTALL = REPO / "clients" / "maniskill" / "install.sh"
 sys.path.insert(0, str(REPO / "clients" / "maniskill"))
-from vdp_maniskill_client import renderer, tasks  # noqa: E402  (pure Python modules)
+from vdp_maniskill_client import renderer, rollout, tasks  # noqa: E402  (pure Python at import)
 
 ENV_ID = "PokeCube-v1"
 
@@ -30,6 +30,23 @@ def test_instructions_match_the_converter():
   """The client prompts with the instruction the converter stores for each of the paper's tasks."""
   for env_id, task in tasks.TASKS.items():
     assert maniskill.INSTRUCTIONS[env_id] == task.instruction, env_id
+
+
+def test_videos_kept_are_the_first_successes_and_failures(tmp_path):
+  """Every episode records a video; the first two successes and the first two failures by episode
+  index are kept whatever order the env processes finished in, and the others are deleted."""
+  outcomes = {0: False, 1: False, 2: True, 3: False, 4: True, 5: True, 6: False, 7: True}
+  (tmp_path / "videos").mkdir()
+  results = []
+  for episode in (5, 3, 7, 0, 6, 2, 1, 4):  # the order imap_unordered returned them in
+    video = f"videos/ep{episode:03d}.gif"
+    (tmp_path / video).write_bytes(b"GIF89a")
+    results.append({"episode": episode, "success": outcomes[episode], "video": video})
+  settings = rollout.Settings(host="-", port=0, max_steps=1, out=str(tmp_path), videos_per_outcome=2)
+  rollout.prune_videos(results, settings)
+  assert sorted(r["episode"] for r in results if r["video"]) == [0, 1, 2, 4]
+  assert sorted(p.name for p in (tmp_path / "videos").iterdir()) == [f"ep{k:03d}.gif" for k in (0, 1, 2, 4)]
+  assert rollout.keep_videos(results, 0) == set()
 
 
 def test_lavapipe_version_is_read_from_its_icd(tmp_path, monkeypatch):

@@ -6,7 +6,8 @@ resets from seed --seed + k (the default 10000 keeps them apart from the demonst
 1, ...), runs for the task's own step limit (--max_steps overrides it) and succeeds at the first
 step with ``info["success"]``. Writes <out>/<task>_<policy>.json (vdp_jax.evaluate's report:
 success rate with a 95% Wilson interval, per-episode outcomes, seeds and stage flags) and
-<out>/videos/*.gif. Exit status 2: bad arguments (one line says which).
+<out>/videos/*.gif: the first --videos successful and the first --videos failed episodes (every
+episode is recorded, the rest deleted at the end). Exit status 2: bad arguments (one line says which).
 """
 
 from __future__ import annotations
@@ -27,13 +28,17 @@ def parse(argv):
   p.add_argument("--seed", type=int, default=10000, help="reset seed of episode 0 (episode k: seed + k)")
   p.add_argument("--max_steps", type=int, default=None, help="default: the task's own step limit")
   p.add_argument("--render_size", type=int, default=None, help="camera H = W (default: the task's, 128)")
-  p.add_argument("--videos", type=int, default=2, help="episodes with a video")
+  p.add_argument(
+    "--videos", type=int, default=2, help="videos kept of each outcome: the first N successes and the first N failures"
+  )
   p.add_argument("--prompt", default=None, help="the instruction (default: the task's)")
   p.add_argument("--out", required=True)
   p.add_argument("--connect_timeout_s", type=float, default=120.0)
   args = p.parse_args(argv)
   if args.env_id not in tasks.TASKS and args.prompt is None:
     p.error(f"--env_id={args.env_id}: not one of {', '.join(tasks.TASKS)}; pass --prompt for another task")
+  if args.videos < 0:
+    p.error(f"--videos must be >= 0, got {args.videos}")
   if args.episodes < 1:
     p.error(f"--episodes must be >= 1, got {args.episodes}")
   return args
@@ -51,9 +56,10 @@ def main(argv=None) -> int:
     out=args.out,
     render_hw=(args.render_size, args.render_size) if args.render_size else None,
     connect_timeout_s=args.connect_timeout_s,
+    videos_per_outcome=args.videos,
   )
   jobs = [
-    rollout.Job(args.env_id, instruction, k, args.seed + k, k < args.videos) for k in range(args.episodes)
+    rollout.Job(args.env_id, instruction, k, args.seed + k, args.videos > 0) for k in range(args.episodes)
   ]
   rollout.evaluate(args.env_id, jobs, settings, args.num_envs)
   return 0

@@ -34,7 +34,8 @@ VIDEO_CAMERA = "base_camera"
 
 @dataclasses.dataclass(frozen=True)
 class Job:
-  """One episode: task, instruction, its index and reset seed, whether to keep a video."""
+  """One episode: task, instruction, its index and reset seed, whether to record its video (kept or
+  not by ``keep_videos`` once every outcome is known)."""
 
   env_id: str
   instruction: str
@@ -51,6 +52,7 @@ class Settings:
   out: str
   render_hw: tuple[int, int] | None = None
   connect_timeout_s: float = 120.0
+  videos_per_outcome: int = 2
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
@@ -215,6 +217,26 @@ def summarize(env_id: str, results: list[dict[str, Any]], meta: dict[str, Any], 
   }
 
 
+def keep_videos(results: list[dict[str, Any]], per_outcome: int) -> set[int]:
+  """Episode indices whose videos are kept: the first ``per_outcome`` successes and the first
+  ``per_outcome`` failures by episode index, among the episodes that recorded one, so the set is
+  the same however the env processes interleaved."""
+  kept: set[int] = set()
+  for outcome in (True, False):
+    recorded = sorted(r["episode"] for r in results if r["video"] and r["success"] == outcome)
+    kept.update(recorded[:per_outcome])
+  return kept
+
+
+def prune_videos(results: list[dict[str, Any]], settings: Settings) -> None:
+  """Deletes the recorded videos ``keep_videos`` does not keep and clears their ``video`` entries."""
+  kept = keep_videos(results, settings.videos_per_outcome)
+  for r in results:
+    if r["video"] and r["episode"] not in kept:
+      os.remove(os.path.join(settings.out, r["video"]))
+      r["video"] = None
+
+
 def run_jobs(jobs: list[Job], settings: Settings, num_envs: int) -> tuple[list[dict[str, Any]], dict[str, Any]]:
   """Runs the jobs on ``num_envs`` env processes (spawned: SAPIEN's render contexts do not survive
   a fork); returns (episode results, server metadata)."""
@@ -250,6 +272,7 @@ def evaluate(env_id: str, jobs: list[Job], settings: Settings, num_envs: int) ->
   os.makedirs(settings.out, exist_ok=True)
   t0 = time.monotonic()
   results, meta = run_jobs(jobs, settings, num_envs)
+  prune_videos(results, settings)
   report = summarize(env_id, results, meta, settings, {"seconds": time.monotonic() - t0, "num_envs": num_envs})
   path = os.path.join(settings.out, report_name(env_id, report["policy"]))
   write_json(path, report)

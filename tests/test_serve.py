@@ -263,6 +263,47 @@ def test_oversize_message_is_refused_with_a_close_reason(served):
     assert client.infer(frame(server.policy, 6, prompt=PROMPT))["actions"].shape == (8, 7)
 
 
+def stalled_request(port: int, policy, stall_s: float):
+  """Connects, then blocks its own event loop for ``stall_s`` (no pong can go out, as in a
+  client holding the GIL while it builds a scene), then asks for one chunk; returns the reply."""
+  import asyncio  # pylint: disable=import-outside-toplevel
+
+  from websockets.asyncio import client as ws_async  # pylint: disable=import-outside-toplevel
+
+  async def go():
+    async with ws_async.connect(
+      f"ws://127.0.0.1:{port}", compression=None, max_size=None, ping_interval=None
+    ) as conn:
+      await conn.recv()
+      time.sleep(stall_s)
+      await conn.send(wire.packb(frame(policy, 8, prompt=PROMPT)))
+      return wire.unpackb(await conn.recv())
+
+  return asyncio.run(go())
+
+
+def test_keepalive_tolerates_a_stalled_client_within_its_timeout(served):
+  """Pings every 0.1 s: a client stalled for 1 s is kept with a 10 s pong timeout and answered,
+  and dropped with code 1011 with a 0.3 s one."""
+  import copy  # pylint: disable=import-outside-toplevel
+
+  from websockets.exceptions import ConnectionClosed  # pylint: disable=import-outside-toplevel
+
+  server, _, _ = served
+  patient = copy.copy(server)
+  patient.keepalive_interval_s, patient.keepalive_timeout_s = 0.1, 10.0
+  with serve.ServerThread(patient) as thread:
+    assert stalled_request(thread.port, server.policy, 1.0)["actions"].shape == (8, 7)
+  strict = copy.copy(server)
+  strict.keepalive_interval_s, strict.keepalive_timeout_s = 0.1, 0.3
+  with serve.ServerThread(strict) as thread:
+    with pytest.raises(ConnectionClosed) as err:
+      stalled_request(thread.port, server.policy, 1.0)
+  assert err.value.rcvd is not None and err.value.rcvd.code == 1011
+  with pytest.raises(ValueError, match="keepalive"):
+    serve.PolicyServer(server.policy, server.params, server.config, text_encoder=None, keepalive_timeout_s=0)
+
+
 def test_client_reconnects_with_backoff_after_a_server_restart(served):
   server = served[0]
   first = serve.ServerThread(server).start()

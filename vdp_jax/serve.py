@@ -47,6 +47,12 @@ openpi-client raises ``RuntimeError("Error in inference server:\\n<message>")`` 
 connection stays open, its history unchanged. A message over ``max_message_bytes`` closes the
 connection with code 1009 (message too big) and a reason stating the limit.
 
+Keepalive: the server pings every connection every ``keepalive_interval_s`` and closes one whose
+pong has not come within ``keepalive_timeout_s`` (code 1011). The timeout is minutes, not
+websockets' 20 s, because a simulator client stops answering while it holds the GIL in long
+native calls (building a SAPIEN or robosuite scene takes tens of seconds on a loaded machine);
+a dead client costs the server one idle connection until then.
+
 Batching: requests of all connections are collected until ``max_batch`` are waiting, every open
 connection has one waiting (a lone client waits for nobody), or ``max_wait_ms`` has passed since
 the first, and run as one jitted program, padded (with copies
@@ -392,6 +398,7 @@ class PolicyServer:
     text_encoder: "default" (the frozen MiniLM of vdp_jax.data.text), None (embeddings only), a
       directory, or an object with ``dim`` and ``embed(list[str]) -> (B, D)``.
     max_message_bytes: the websocket message limit; default 4 frames' size plus 1 MiB.
+    keepalive_interval_s, keepalive_timeout_s: the keepalive pings (module docstring).
   """
 
   def __init__(
@@ -409,6 +416,8 @@ class PolicyServer:
     cameras=None,
     text_encoder: Any = "default",
     max_message_bytes: int | None = None,
+    keepalive_interval_s: float = 20.0,
+    keepalive_timeout_s: float = 300.0,
   ):
     self.policy, self.params, self.config = policy, params, config
     evaluation = config.get("eval", {}) or {}
@@ -432,6 +441,12 @@ class PolicyServer:
     h, w = self.spec.image_hw
     frame_bytes = len(self.spec.cameras) * (h * w * 3 + 8 * (9 + 16) + (8 * h * w if self.spec.depth else 0))
     self.max_message_bytes = int(max_message_bytes or 4 * frame_bytes + _MESSAGE_SLACK_BYTES)
+    if keepalive_interval_s <= 0 or keepalive_timeout_s <= 0:
+      raise ValueError(
+        f"keepalive: interval and timeout must be positive seconds, got {keepalive_interval_s} and "
+        f"{keepalive_timeout_s}"
+      )
+    self.keepalive_interval_s, self.keepalive_timeout_s = float(keepalive_interval_s), float(keepalive_timeout_s)
     self._text_cache: dict[str, np.ndarray] = {}
     self._text_lock = threading.Lock()
     self._connections = itertools.count(1)
@@ -541,6 +556,8 @@ class PolicyServer:
         port,
         max_size=self.max_message_bytes,
         compression=None,  # images: deflate costs time and gains little
+        ping_interval=self.keepalive_interval_s,
+        ping_timeout=self.keepalive_timeout_s,
       ) as server:
         bound = next(s.getsockname()[1] for s in server.sockets)
         if ready is not None:
@@ -767,6 +784,9 @@ def define_flags(flag_values) -> None:
     "text_encoder", "default", "'default' (bundled MiniLM), 'none' (embeddings only) or a directory", **fv
   )
   flags.DEFINE_integer("max_message_bytes", None, "websocket message limit (default: 4 frames + 1 MiB)", **fv)
+  flags.DEFINE_float(
+    "keepalive_timeout_s", 300.0, "close a connection whose keepalive pong is this late (module docstring)", **fv
+  )
   flags.DEFINE_boolean("warmup", True, "compile every batch size before listening", **fv)
 
 
@@ -794,6 +814,7 @@ def run(args: types.SimpleNamespace) -> int:
       cameras=args.cameras,
       text_encoder=args.text_encoder,
       max_message_bytes=args.max_message_bytes,
+      keepalive_timeout_s=args.keepalive_timeout_s,
     )
   except (FileNotFoundError, ValueError) as err:
     cli.usage_error(PROG, _one_line(err))

@@ -115,12 +115,12 @@ def _env(env_id: str, settings: Settings):
 
 
 def run_episode(job: Job, settings: Settings) -> dict[str, Any]:
+  env = _env(job.env_id, settings)  # before connecting: building the scene blocks this process
   if "client" not in _STATE:
     client = _connect(settings)
     _STATE.update(client=client, meta=client.get_server_metadata())
   client, meta = _STATE["client"], _STATE["meta"]
   cameras, image_hw, execute = meta["cameras"], tuple(meta["image_size"]), int(meta["execute"])
-  env = _env(job.env_id, settings)
   t0 = time.monotonic()
   obs, _ = env.reset(seed=job.seed)
   plan: list[np.ndarray] = []

@@ -25,13 +25,15 @@ TASKS = {
   "poke_cube": {
     "env_id": "PokeCube-v1",
     "cameras": ("base_camera",),
-    # The env's boolean info flags in the order an episode reaches them (reports and tables).
+    # The env's boolean info flags that mark progress, in the order an episode reaches them: the
+    # tables' stages (the reports keep every flag).
     "stages": ("is_peg_grasped", "is_peg_cube_fit", "is_cube_placed"),
   },
   "place_sphere": {
     "env_id": "PlaceSphere-v1",
     "cameras": ("base_camera",),
-    "stages": ("is_obj_grasped", "is_obj_on_bin", "is_obj_static"),
+    # Not is_obj_static: the sphere rests from the reset on, so every episode "reaches" it.
+    "stages": ("is_obj_grasped", "is_obj_on_bin"),
   },
   "hook_cube": {
     "env_id": "PullCubeTool-v1",

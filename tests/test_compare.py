@@ -928,11 +928,13 @@ def test_train_stage_exports_serving_checkpoints_that_another_workdir_only_evalu
 
 
 def test_maniskill_stages_in_task_order_and_the_caption_names_the_backend(tmp_path):
-  """The ManiSkill client reports its env's flags alphabetically; tables list them in the order an
-  episode reaches them (configs/maniskill.py), MJX stage names keep their own order, and the caption
-  names the backend's tasks."""
+  """The ManiSkill client reports its env's flags alphabetically; tables list the task's declared
+  stages in the order an episode reaches them (configs/maniskill.py) and leave out its other flags,
+  MJX stage names keep their own order, and the caption names the backend's tasks."""
   flags = ["is_cube_placed", "is_peg_cube_fit", "is_peg_grasped", "other_flag"]
-  assert compare.stage_order("poke_cube", flags) == ["is_peg_grasped", "is_peg_cube_fit", "is_cube_placed", "other_flag"]
+  assert compare.stage_order("poke_cube", flags) == ["is_peg_grasped", "is_peg_cube_fit", "is_cube_placed"]
+  sphere = ["is_obj_grasped", "is_obj_on_bin", "is_obj_static"]
+  assert compare.stage_order("place_sphere", sphere) == ["is_obj_grasped", "is_obj_on_bin"]
   assert compare.stage_order("poke_cube", ["cube_pushed_2cm", "cube_halfway"]) == ["cube_pushed_2cm", "cube_halfway"]
   run = tmp_path / "runs" / "volumedp" / "poke_cube" / "seed0"
   _write(

@@ -435,12 +435,15 @@ def build_plan(
 
 # ----------------------------------------------------------------------------- run records
 def stage_order(task: str, names: Iterable[str]) -> list[str]:
-  """`names` (a report's stage flags) in the order an episode reaches them where the ManiSkill3
-  task declares one (configs/maniskill.py TASKS[task]["stages"]; the client reports its env's
-  flags alphabetically), else as given (the MJX envs report theirs in order)."""
+  """The stages of `names` (a report's stage flags) for the tables, in the order an episode reaches
+  them. A ManiSkill3 report has every boolean flag of its env's info, alphabetically; where the
+  task declares its stages (configs/maniskill.py TASKS[task]["stages"]) only those are kept, in
+  that order, so a flag that is a state rather than a step (PlaceSphere's is_obj_static holds from
+  the reset) stays in the report and out of the tables. Names the task does not declare at all
+  (the MJX envs', already in order) are kept as given."""
   names = list(names)
   declared = [s for s in maniskill_configs.TASKS.get(task, {}).get("stages", ()) if s in names]
-  return declared + [s for s in names if s not in declared]
+  return declared or names
 
 
 def read_run(directory: str, method: str, task: str, seed: int) -> dict[str, Any]:

@@ -174,6 +174,7 @@ def main(argv: Sequence[str] | None = None, runner: runners.Runner | None = None
           compare.parse_methods(args.methods) if args.methods else None,
           compare.parse_tasks(args.tasks) if args.tasks else None,
           compare.parse_seeds(args.seeds) if args.seeds else None,
+          backend=args.backend,
         )
       )
       return 0

@@ -661,6 +661,20 @@ def test_summary_only_reads_a_run_tree(tmp_path, capsys):
   assert (tmp_path / "compare.md").read_text() == table
 
 
+def test_summary_only_of_gathered_reports_names_the_backend_it_is_given(tmp_path):
+  """Run directories gathered from elsewhere (no saved summary) take --backend's caption; a saved
+  summary's settings, once written, are what a later call without --backend reads."""
+  report_file = tmp_path / "runs/volumedp/place_sphere/seed0/eval_final/place_sphere_volumedp.json"
+  _write(str(report_file), {"success_rate": 0.25, "episodes": 4, "errors": []})
+  assert compare_cli.main([f"--workdir={tmp_path}", "--summary_only", "--backend=maniskill"]) == 0
+  assert (tmp_path / "compare.md").read_text().startswith("Success rate (%) on the ManiSkill3 tasks:")
+  assert compare_cli.main([f"--workdir={tmp_path}", "--summary_only"]) == 0
+  assert (tmp_path / "compare.md").read_text().startswith("Success rate (%) on the ManiSkill3 tasks:")
+  (tmp_path / "compare.json").unlink()
+  assert compare_cli.main([f"--workdir={tmp_path}", "--summary_only"]) == 0
+  assert (tmp_path / "compare.md").read_text().startswith("Success rate (%) on the MJX tasks:")
+
+
 class FakeRunner:
   """Stands in for the three CLIs: makes the files each would leave; fails where told."""
 

@@ -761,13 +761,15 @@ def write_summary(
   methods: Sequence[Method] | None = None,
   tasks: Sequence[str] | None = None,
   seeds: Sequence[int] | None = None,
+  backend: str = "mjx",
 ) -> str:
   """Rewrites <workdir>/<name>.md/.json/.png from the run directories (what `discover` finds,
-  unless given) with the saved summary's settings; returns the Markdown. ValueError without runs."""
+  unless given) with the saved summary's settings, or, where none is saved (run directories
+  gathered from elsewhere), with `backend`'s; returns the Markdown. ValueError without runs."""
   found_methods, found_tasks, found_seeds = discover(workdir, name)
   methods, tasks, seeds = methods or found_methods, tasks or found_tasks, seeds or found_seeds
   if not (methods and tasks and seeds):
     raise ValueError(f"--summary_only: no runs under {os.path.join(workdir, 'runs')}")
   records = summary_records(workdir, methods, tasks, seeds)
-  settings = saved_summary(workdir, name).get("settings")
+  settings = saved_summary(workdir, name).get("settings") or {"backend": backend}
   return report.write_compare_outputs(workdir, records, methods, tasks, seeds, settings, name=name)

@@ -20,8 +20,8 @@
 # and the GPU host has no package index, so carry those as cp312 wheels, 21 MB, built with
 # `pip wheel mujoco==4.0.1 brax==0.14.2 jaxopt glfw pyopengl -w .whl` and then copying
 # mujoco_core, mujoco-4, mujoco_mjx, trimesh, ml_collections, brax, jaxopt, glfw and pyopengl from
-# .whl into .whlB (the full .whl, 43 MB, works too; these are what the comparison imports); start
-# the command with
+# .whl into .whlB, plus the tensorflow-datasets wheels that launch/gpu/train_for_eval.sh lists
+# (training reads the RLDS datasets through it); start the command with
 #   python3 -m pip install -q --no-index --no-deps --target /tmp/site .whlB/*.whl && export PYTHONPATH=/tmp/site:$PWD
 #
 # TRAIN_S bounds each shard (train + evaluate); on timeout compare.py passes SIGTERM to the

@@ -19,8 +19,11 @@
 #   python launch/compare.py --workdir=<workdir> <the same ARGS> --methods=<the same METHODS> \
 #       --eval_episodes=64 --eval_max_steps=200 --eval_num_envs=2      # evaluates, trains nothing
 #
-# The device image lacks ml-collections and tensorflow-datasets: carry the wheels of
-# ../shared/tools/device-wheels.sh (the MuJoCo ones are not needed here) and start the command with
+# The device image lacks ml-collections and tensorflow-datasets: carry their cp312 wheels and
+# those of tensorflow-datasets' own imports the image also lacks (array-record, dm-tree,
+# immutabledict, promise, simple-parsing, termcolor, toml, tensorflow-metadata, whose generated
+# code needs protobuf >= 6.31, so protobuf 6.33 and googleapis-common-protos too; MuJoCo is not
+# needed here), about 17 MB, and start the command with
 #   python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl && export PYTHONPATH=/tmp/site:$PWD
 set -u
 PY=${PY:-python3}; TRAIN_S=${TRAIN_S:-450}; PART_MB=${PART_MB:-15}

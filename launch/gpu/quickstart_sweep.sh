@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Recipe levers of the embedded default (configs/mjx.py:poke_cube,quickstart: VolumeDP, 2000
-# steps, evaluated on 64 episodes at its 150-step limit), training seeds SEEDS (default 0,1), on one GPU in
-# one call: what each lever buys in success before any of them is paid for in CPU minutes.
+# steps, evaluated on 64 episodes at its 150-step limit), training seeds SEEDS (default 0,1), on
+# one GPU in one call: what each lever buys in success before any is paid for in CPU minutes.
 #
 #   OUT=$OUT bash launch/gpu/quickstart_sweep.sh      # carry .whl (launch/gpu/compare_one_gpu.sh)
 #

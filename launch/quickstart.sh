@@ -34,7 +34,7 @@ PHASE="install"
 # Rough minutes of each phase on an otherwise idle 2-core CPU, for the time-left estimate; other
 # jobs on the machine stretch them, and a second run takes less (cached demonstrations and
 # compiled programs). The measured runs are in RESULTS.md, "The embedded default".
-declare -A TYPICAL=([install]=3 [collect]=2 [train]=18 [evaluate]=6)
+declare -A TYPICAL=([install]=2 [collect]=1 [train]=18 [evaluate]=3)
 ORDER=(install collect train evaluate)
 phase() {  # phase NAME MESSAGE: announce phase NAME with the typical time left from its start
   PHASE="$1"

@@ -79,15 +79,18 @@ def test_quickstart_variant():
   assert c.eval.every == 0 and c.checkpoint.keep_best == 0 and c.eval.episode_length == 150
 
 
-def test_maniskill_quickstart_trains_the_mjx_quickstart_model():
-  """The ManiSkill3 and MJX CPU-budget tables train the same model with the same optimiser."""
+def test_maniskill_quickstart_trains_the_cpu_recipe_model():
+  """The ManiSkill3 and MJX CPU-budget tables train the CPU recipe's model with the same optimiser;
+  the MJX quickstart alone trades voxels for steps (8^3 for 12^3, 8000 steps)."""
   mjx, ms = _get("mjx", "poke_cube,quickstart"), _get("maniskill", "poke_cube,quickstart")
+  assert tuple(mjx.model.volume.grid_shape) == (8, 8, 8) and mjx.total_steps == 8000
+  assert tuple(ms.model.volume.grid_shape) == (12, 12, 12) and ms.total_steps == 2000
   assert ms.model.to_dict() == {**mjx.model.to_dict(), "volume": ms.model.volume.to_dict()}
-  volume = {k: v for k, v in ms.model.volume.to_dict().items() if k != "bounds"}
-  assert volume == {k: v for k, v in mjx.model.volume.to_dict().items() if k != "bounds"}
-  assert tuple(ms.model.volume.grid_shape) == (12, 12, 12) and tuple(ms.model.image_hw) == (64, 64)
-  for key in ("batch_size", "total_steps"):
-    assert ms[key] == mjx[key]
+  skip = ("bounds", "grid_shape")
+  volume = {k: v for k, v in ms.model.volume.to_dict().items() if k not in skip}
+  assert volume == {k: v for k, v in mjx.model.volume.to_dict().items() if k not in skip}
+  assert tuple(ms.model.image_hw) == (64, 64) and ms.model.tokens.conv3d == "stacked2d"
+  assert ms.batch_size == mjx.batch_size
   assert ms.optim.to_dict() == mjx.optim.to_dict() and ms.data.augment == mjx.data.augment == "shift"
   assert ms.env_id == "PokeCube-v1" and tuple(ms.data.cameras) == ("base_camera",)
 

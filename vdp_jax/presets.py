@@ -17,7 +17,12 @@ from vdp_jax import workspaces
 # Model fields that choose how the model is computed, not what it computes: the same parameters
 # and the same values (tests/test_deformable_pallas.py, tests/test_token_pooling.py), so a run may
 # resume with another choice, e.g. continue on a GPU with the Pallas kernels.
-IMPLEMENTATION_FIELDS = ("model.volume.sampler", "model.volume.remat", "model.tokens.pooling")
+IMPLEMENTATION_FIELDS = (
+  "model.volume.sampler",
+  "model.volume.remat",
+  "model.tokens.pooling",
+  "model.tokens.conv3d",
+)
 
 
 def model_config(size: str = "paper") -> ml_collections.ConfigDict:
@@ -69,6 +74,10 @@ def model_config(size: str = "paper") -> ml_collections.ConfigDict:
   # "xla": softmax weights materialised (the reference); "pallas": streamed softmax, pooling and the
   # aux BCE's coverage without (B, N, V) float32 weights (vdp_jax/ops/token_pooling.py). Same values.
   c.tokens.pooling = "xla"
+  # "xla": the native 3D convolution (cuDNN on GPUs); "stacked2d": the same convolution as one 2D
+  # convolution over k stacked slices, about 4x faster on XLA:CPU (vdp_jax/models/tokens.py
+  # StackedConv3D). Same parameters and values.
+  c.tokens.conv3d = "xla"
   c.tokens.aux_weight = 0.1  # weight of the auxiliary BCE on the token weights (Sec. III-B)
   c.tokens.aux_radius = 0.04  # metres around the eef / gripper-change points marked positive
   # Not in the paper: (x, y, z) metres in the end-effector frame of a rigidly held tool's working
@@ -277,6 +286,7 @@ def apply_cpu_recipe(c: ml_collections.ConfigDict) -> None:
   c.model.decoder.width = 128
   c.model.decoder.depth = 4
   c.model.diffusion.num_train_steps = 100
+  c.model.tokens.conv3d = "stacked2d"  # XLA:CPU's 3D convolution is ~4x slower than this form
   c.batch_size = 16
   c.total_steps = 2000
   c.optim.lr = 1e-3

@@ -40,6 +40,8 @@ from vdp_jax.ops import token_pooling
 Dtype = Any
 
 POOLING_IMPLS = ("xla", "pallas")
+# Formulations of the learner's 3D convolutions (``StackedConv3D``); same parameters, same values.
+CONV3D_IMPLS = ("xla", "stacked2d")
 # log(1 - p) is clipped to <= -_LOG_NOT_MIN_GAP inside log(-expm1(.)) so that a voxel with
 # all weights exactly 0 gives log p = log(1e-20) ~ -46 instead of -inf.
 _LOG_NOT_MIN_GAP = 1e-20
@@ -61,6 +63,60 @@ def project_tokens(pooled: jax.Array, out_dim: int, dtype: Dtype, param_dtype: D
   """
   tokens = nn.Dense(out_dim, dtype=dtype, param_dtype=param_dtype, name="mlp_in")(pooled.astype(dtype))
   return nn.Dense(out_dim, dtype=dtype, param_dtype=param_dtype, name="mlp_out")(nn.gelu(tokens))
+
+
+class StackedConv3D(nn.Module):
+  """A stride-1, SAME-padded 3D convolution computed as one 2D convolution; ``nn.Conv``'s parameters.
+
+  out[b, x, y, z] = sum_{i, j, l} in_pad[b, x + i, y + j, z + l] @ kernel[i, j, l] + bias, which is
+  a 2D convolution over (Y, Z) of the input with its k X-neighbours stacked on the channel axis
+  (k * Cin channels), on the B * X slices as a batch. XLA:CPU runs 2D convolutions through its
+  fast kernels and 3D ones through a generic loop, so on a CPU this form of the token learner's
+  convolutions takes about a quarter of the time for the same values (BENCHMARKS.md, "Quickstart
+  train step"); it holds a k-times-wider copy of the input, so GPUs keep the native 3D op.
+
+  The parameters are those of ``nn.Conv(features, (k, k, k))`` under the same name ('kernel'
+  (k, k, k, Cin, Cout) with LeCun-normal init, 'bias' (Cout,) zeros), so a checkpoint serves
+  either formulation.
+
+  Attributes:
+    features: Cout.
+    kernel_size: k, the cubic kernel size.
+    dtype: compute dtype (inputs, kernel and bias are cast to it, as ``nn.Conv`` does).
+    param_dtype: parameter dtype.
+  """
+
+  features: int
+  kernel_size: int
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    """(B, X, Y, Z, Cin) -> (B, X, Y, Z, Cout)."""
+    if x.ndim != 5:
+      raise ValueError(f"StackedConv3D: expected (B, X, Y, Z, C), got {tuple(x.shape)}")
+    k = self.kernel_size
+    b, gx, gy, gz, cin = x.shape
+    kernel = self.param(
+      "kernel", nn.initializers.lecun_normal(), (k, k, k, cin, self.features), self.param_dtype
+    )
+    bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), self.param_dtype)
+    x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+    # SAME padding of XLA: k - 1 in total, the smaller half before.
+    before = (k - 1) // 2
+    padded = jnp.pad(x, ((0, 0), (before, k - 1 - before), (0, 0), (0, 0), (0, 0)))
+    stacked = jnp.concatenate([padded[:, i : i + gx] for i in range(k)], axis=-1)  # (B, X, Y, Z, k Cin)
+    # kernel[i, j, l, c] -> kernel2d[j, l, i * Cin + c], the stacking order above.
+    kernel2d = jnp.transpose(kernel, (1, 2, 0, 3, 4)).reshape(k, k, k * cin, self.features)
+    out = jax.lax.conv_general_dilated(
+      stacked.reshape(b * gx, gy, gz, k * cin),
+      kernel2d,
+      window_strides=(1, 1),
+      padding="SAME",
+      dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )  # (B X, Y, Z, Cout)
+    return out.reshape(b, gx, gy, gz, self.features) + bias
 
 
 class SpatialTokenLearner(nn.Module):
@@ -97,6 +153,8 @@ class SpatialTokenLearner(nn.Module):
       streamed kernels of ``vdp_jax.ops.token_pooling``: no (B, N, V) float32 weights exist, and
       only the per-voxel ``log_not_picked`` the auxiliary BCE needs is returned). Same values.
     coverage: with "pallas", also compute ``log_not_picked`` (needed only by the auxiliary loss).
+    conv3d: formulation of the 3D convolutions (conv_rank 3): "xla" (``nn.Conv``) or "stacked2d"
+      (``StackedConv3D``, about 4x faster on CPUs). Same parameters, same values.
     dtype: compute dtype of the convolutions and MLP; the softmax and the weighted sum
       over voxels are float32.
     param_dtype: parameter dtype.
@@ -112,6 +170,7 @@ class SpatialTokenLearner(nn.Module):
   conv_rank: int = 3
   pooling: str = "xla"
   coverage: bool = True
+  conv3d: str = "xla"
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
@@ -151,6 +210,8 @@ class SpatialTokenLearner(nn.Module):
       raise ValueError(f"num_conv_layers must be >= 1, got {self.num_conv_layers}")
     if self.pooling not in POOLING_IMPLS:
       raise ValueError(f"pooling: expected one of {POOLING_IMPLS}, got {self.pooling!r}")
+    if self.conv3d not in CONV3D_IMPLS:
+      raise ValueError(f"conv3d: expected one of {CONV3D_IMPLS}, got {self.conv3d!r}")
     if self.num_conv_layers > 1 and self.hidden % self.norm_groups:
       raise ValueError(f"hidden ({self.hidden}) must be divisible by norm_groups ({self.norm_groups})")
     num_voxels = math.prod(spatial)
@@ -162,14 +223,13 @@ class SpatialTokenLearner(nn.Module):
     x = jnp.concatenate([f3d.astype(self.dtype), text_volume], axis=-1)  # F^g_3d (2C)
 
     # flax's Conv treats every axis before the last conv_rank spatial ones as a batch axis.
-    conv = lambda feats, name, kernel=self.kernel: nn.Conv(
-      feats,
-      (kernel,) * self.conv_rank,
-      padding="SAME",
-      dtype=self.dtype,
-      param_dtype=self.param_dtype,
-      name=name,
-    )
+    def conv(feats, name, kernel=self.kernel):
+      if self.conv_rank == 3 and self.conv3d == "stacked2d":
+        return StackedConv3D(feats, kernel, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
+      return nn.Conv(
+        feats, (kernel,) * self.conv_rank, padding="SAME", dtype=self.dtype, param_dtype=self.param_dtype, name=name
+      )
+
     for layer in range(self.num_conv_layers - 1):
       x = conv(self.hidden, f"conv_{layer}")(x)
       x = nn.GroupNorm(

@@ -125,6 +125,7 @@ class LearnedTokens:
 
   conv_rank: int = 3
   pooling: str = "xla"
+  conv3d: str = "xla"
   has_token_weights = True
 
   def __call__(self, config, dtype, representation, obs):
@@ -139,6 +140,7 @@ class LearnedTokens:
       logit_kernel=c.get("logit_kernel", 3),
       conv_rank=self.conv_rank,
       pooling=self.pooling,
+      conv3d=self.conv3d,
       coverage=c.aux_weight != 0,
       dtype=dtype,
       name="token_learner",
@@ -185,15 +187,15 @@ class ConvSummary:
     ), Aux()
 
 
-def token_source(ablation: Ablation, pooling: str = "xla"):
-  """The token source the validated ablation names (module docstring); ``pooling`` is the learned
-  sources' ``tokens.pooling`` implementation."""
+def token_source(ablation: Ablation, pooling: str = "xla", conv3d: str = "xla"):
+  """The token source the validated ablation names (module docstring); ``pooling`` and ``conv3d``
+  are the learned sources' ``tokens.pooling`` and ``tokens.conv3d`` implementations."""
   if ablation.representation == "image":
     return LearnedTokens(conv_rank=2, pooling=pooling)
   if ablation.conditioning == "conv":
     return ConvSummary()
   if ablation.token_selection == "learned":
-    return LearnedTokens(conv_rank=3, pooling=pooling)
+    return LearnedTokens(conv_rank=3, pooling=pooling, conv3d=conv3d)
   return SelectedVoxels(ablation.token_selection, ablation.coarse_grid, ablation.random_seed)
 
 
@@ -295,7 +297,12 @@ class VolumeDP(Method):
       raise ValueError(
         f"config.tokens.pooling: unknown value {self.pooling!r}; expected one of {tokens_lib.POOLING_IMPLS}"
       )
-    self.source = token_source(self.ablation, self.pooling)
+    self.conv3d = config.tokens.get("conv3d", "xla")  # configs saved before the switch: XLA
+    if self.conv3d not in tokens_lib.CONV3D_IMPLS:
+      raise ValueError(
+        f"config.tokens.conv3d: unknown value {self.conv3d!r}; expected one of {tokens_lib.CONV3D_IMPLS}"
+      )
+    self.source = token_source(self.ablation, self.pooling, self.conv3d)
     # Voxel centres are a numpy constant of the config: folded into every compiled program, never
     # an array committed to one device (which a sharded train step would have to copy).
     self.voxel_centers = geometry.voxel_centers(
@@ -321,7 +328,7 @@ class VolumeDP(Method):
 
   def weights_encoder(self) -> nn.Module:
     # The XLA pooling returns the weights; parameters do not depend on the pooling implementation.
-    source = token_source(self.ablation, "xla")
+    source = token_source(self.ablation, "xla", self.conv3d)
     return VolumeDPEncoder(self.config, source, single_token=self.ablation.conditioning != "multi_token")
 
   def head(self) -> nn.Module:

@@ -336,3 +336,10 @@ def test_kernels_lower_to_triton_for_an_h100(op):
     text = program.trace(logits, features).lower(lowering_platforms=("cuda",)).as_text()
   # Every kernel is one Triton custom call: pooling fwd + bwd; coverage adds its fwd and row kernels.
   assert text.count("custom_call @__gpu$xla.gpu.triton") == (2 if op == "pool" else 4)
+
+
+def test_unknown_conv3d_is_named():
+  c = _tiny_config("xla")
+  c.tokens.conv3d = "cudnn"
+  with pytest.raises(ValueError, match=r"config.tokens.conv3d.*'cudnn'.*\('xla', 'stacked2d'\)"):
+    make_policy(c)

@@ -341,3 +341,68 @@ def test_with_tool_point_appends_one_valid_point():
     [True, True, False, True],
   ]
   np.testing.assert_allclose(points[:, :3], 1.0)
+
+
+# ------------------------------------------------------------- the 3D convolution as one 2D one
+def np_conv3d_same(x, kernel, bias):
+  """Stride-1 SAME 3D convolution in float64 loops: x (B, X, Y, Z, Cin), kernel (k, k, k, Cin, Cout)."""
+  k = kernel.shape[0]
+  before = (k - 1) // 2
+  pad = [(0, 0)] + [(before, k - 1 - before)] * 3 + [(0, 0)]
+  xp = np.pad(x.astype(np.float64), pad)
+  b, gx, gy, gz, _ = x.shape
+  out = np.zeros((b, gx, gy, gz, kernel.shape[-1]))
+  for i in range(k):
+    for j in range(k):
+      for m in range(k):
+        out += xp[:, i : i + gx, j : j + gy, m : m + gz] @ kernel[i, j, m].astype(np.float64)
+  return out + bias
+
+
+@pytest.mark.parametrize("kernel_size", [3, 2, 1])
+def test_stacked_conv3d_matches_float64_loops_and_nn_conv(kernel_size):
+  """Values against float64 loops (an even kernel checks SAME's uneven padding), the parameter tree
+  and init against nn.Conv's, and every gradient against nn.Conv's native 3D convolution."""
+  import flax.linen as nn
+
+  rng = np.random.default_rng(3)
+  x = rng.normal(size=(2,) + GRID + (5,)).astype(np.float32)
+  stacked = tokens_lib.StackedConv3D(features=6, kernel_size=kernel_size)
+  native = nn.Conv(6, (kernel_size,) * 3, padding="SAME")
+  params = stacked.init(jax.random.key(1), x)
+  native_params = native.init(jax.random.key(1), x)
+  assert jax.tree.map(np.shape, params) == jax.tree.map(np.shape, native_params)
+  for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(native_params)):
+    np.testing.assert_array_equal(a, b)  # same names, shapes and initialisers: same draws
+  params = jax.tree.map(lambda p: p + rng.normal(scale=0.1, size=p.shape).astype(p.dtype), params)
+  kernel, bias = (np.asarray(params["params"][n]) for n in ("kernel", "bias"))
+  out = np.asarray(jax.jit(stacked.apply)(params, x))
+  np.testing.assert_allclose(out, np_conv3d_same(x, kernel, bias), rtol=1e-5, atol=1e-5)
+
+  cotangent = rng.normal(size=out.shape).astype(np.float32)
+  grad = lambda module: jax.jit(jax.grad(lambda p, v: jnp.sum(module.apply(p, v) * cotangent), argnums=(0, 1)))
+  (g_params, g_x), (n_params, n_x) = grad(stacked)(params, x), grad(native)(params, x)
+  np.testing.assert_allclose(g_x, n_x, rtol=1e-4, atol=1e-5)
+  for name in ("kernel", "bias"):
+    np.testing.assert_allclose(g_params["params"][name], n_params["params"][name], rtol=1e-4, atol=1e-4)
+
+
+def test_token_learner_conv3d_choice_keeps_parameters_and_values():
+  rng = np.random.default_rng(4)
+  f3d = rng.normal(size=(2,) + GRID + (CHANNELS,)).astype(np.float32)
+  text = rng.normal(size=(2, TEXT_DIM)).astype(np.float32)
+  learners = {
+    impl: tokens_lib.SpatialTokenLearner(num_tokens=NUM_TOKENS, out_dim=OUT_DIM, hidden=8, norm_groups=4, conv3d=impl)
+    for impl in tokens_lib.CONV3D_IMPLS
+  }
+  params = learners["xla"].init(jax.random.key(0), f3d, text)
+  assert jax.tree.map(np.shape, learners["stacked2d"].init(jax.random.key(0), f3d, text)) == jax.tree.map(
+    np.shape, params
+  )
+  (want, want_weights, _), (got, got_weights, _) = (learners[i].apply(params, f3d, text) for i in ("xla", "stacked2d"))
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(got_weights, want_weights, rtol=1e-5, atol=1e-6)
+  with pytest.raises(ValueError, match=r"conv3d: expected one of \('xla', 'stacked2d'\), got 'cudnn'"):
+    tokens_lib.SpatialTokenLearner(num_tokens=2, out_dim=4, hidden=8, norm_groups=4, conv3d="cudnn").init(
+      jax.random.key(0), f3d, text
+    )

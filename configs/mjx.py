@@ -57,9 +57,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.checkpoint.best_mode = "max"
   if quickstart:
     presets.apply_cpu_recipe(c)
-    # The quickstart trades voxels for steps: on two cores an 8^3 volume trains at ~130 ms per step
+    # The quickstart trades voxels for steps: on two cores an 8^3 volume trains at ~140 ms per step
     # against ~220 ms at 12^3, and at equal CPU time it solves Poke Cube far more often (RESULTS.md,
-    # "The embedded default": 8^3 x 8000 steps 73% against 12^3 x 5000 steps 42%, two seeds each).
+    # "The embedded default": 8^3 x 8000 steps 61% over four seeds, 12^3 x 5000 steps 42% over two).
     c.model.volume.grid_shape = (8, 8, 8)
     c.total_steps = 8000
     # No periodic evaluation: each one compiles an MJX rollout (minutes on 2 cores), and the

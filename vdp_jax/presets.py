@@ -273,10 +273,12 @@ def parse_variant(arg: str | None, known: set[str]) -> tuple[str, set[str]]:
 
 
 def apply_cpu_recipe(c: ml_collections.ConfigDict) -> None:
-  """The 2-core CPU recipe of the quickstart and of the CPU-budget Table II runs (RESULTS.md), on a
-  `train_config("tiny")`: 64x64 images, a 12^3 volume, 16 tokens, a 4-block width-128 decoder,
-  batch 16, 2000 steps at lr 1e-3 after 200 warm-up steps, shift augmentation. The MJX and the
-  ManiSkill3 configs share it, so the two backends' tables train the same models.
+  """The 2-core CPU recipe of the CPU-budget Table II runs (RESULTS.md), on a `train_config("tiny")`:
+  64x64 images, a 12^3 volume, 16 tokens, a 4-block width-128 decoder, the token learner's 3D
+  convolutions in their CPU form (tokens.conv3d), batch 16, 2000 steps at lr 1e-3 after 200 warm-up
+  steps, shift augmentation. The MJX and the ManiSkill3 configs share it, so the two backends'
+  tables train the same models; the MJX quickstart starts from it and trades voxels for steps
+  (configs/mjx.py).
 
   12^3 voxels rather than 10^3: on MJX Poke Cube at 3000 steps 20.3% against 6.2% on the same seed
   (RESULTS.md), for 1.3x the step's FLOPs."""
@@ -286,7 +288,7 @@ def apply_cpu_recipe(c: ml_collections.ConfigDict) -> None:
   c.model.decoder.width = 128
   c.model.decoder.depth = 4
   c.model.diffusion.num_train_steps = 100
-  c.model.tokens.conv3d = "stacked2d"  # XLA:CPU's 3D convolution is ~4x slower than this form
+  c.model.tokens.conv3d = "stacked2d"  # XLA:CPU's native 3D convolution is ~4x slower
   c.batch_size = 16
   c.total_steps = 2000
   c.optim.lr = 1e-3

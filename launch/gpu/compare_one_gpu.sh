@@ -35,7 +35,8 @@ W=${W:-/tmp/cmp}; OUT=${OUT:-runs/compare_gpu}; mkdir -p "$W/data" "$OUT"; L=$OU
 VARIANT=${VARIANT:-quickstart}
 # EXTRA: further compare.py arguments, split on spaces, e.g. "--set eval.episode_length=0".
 read -r -a EXTRA_ARGS <<< "${EXTRA:-}"
-METHODS=${METHODS:-"volumedp,dit_block_policy,dp_small=diffusion_policy;model.unet.down_dims=(64,128,256)"}
+# vdp_12: the CPU table's VolumeDP (the quickstart variant's own volume is 8^3, configs/mjx.py).
+METHODS=${METHODS:-"vdp_12=volumedp;model.volume.grid_shape=(12,12,12),dit_block_policy,dp_small=diffusion_policy;model.unet.down_dims=(64,128,256)"}
 read -r -a TASKS <<< "${TASKS:-poke_cube place_sphere hook_cube stack_pyramid insert_peg}"
 # The package runs from this checkout uninstalled: the repository root is on the import path.
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# Recipe levers of the embedded default (configs/mjx.py:poke_cube,quickstart: VolumeDP, 2000
-# steps, evaluated on 64 episodes at its 150-step limit), training seeds SEEDS (default 0,1), on
-# one GPU in one call: what each lever buys in success before any is paid for in CPU minutes.
+# Recipe levers of the embedded default (configs/mjx.py:poke_cube,quickstart: VolumeDP, here at
+# 2000 steps, evaluated on 64 episodes at its 150-step limit), training seeds SEEDS (default 0,1),
+# on one GPU in one call: what each lever buys in success before any is paid for in CPU minutes.
+# The sweep in RESULTS.md ran when the variant's volume was 12^3 (it is 8^3 now); EXTRA (passed
+# on to compare_one_gpu.sh) reproduces it: EXTRA='--set model.volume.grid_shape=(12,12,12)'.
 #
 #   OUT=$OUT bash launch/gpu/quickstart_sweep.sh      # carry .whl (launch/gpu/compare_one_gpu.sh)
 #

@@ -352,8 +352,8 @@ def test_load_policy_restores_parameters_only_and_names_bad_directories(tmp_path
 
 
 def test_resume_check_allows_another_implementation_of_the_same_model(caplog):
-  """The sampler, remat and pooling choices compute the same model: a resume may switch them;
-  a real model change beside them is refused naming that field alone."""
+  """The sampler, remat, pooling and conv3d choices compute the same model: a resume may switch
+  them; a real model change beside them is refused naming that field alone."""
   import logging
 
   from vdp_jax import presets, train
@@ -361,10 +361,12 @@ def test_resume_check_allows_another_implementation_of_the_same_model(caplog):
   saved = presets.train_config("tiny")
   now = presets.train_config("tiny")
   now.model.volume.sampler, now.model.tokens.pooling, now.model.volume.remat = "pallas", "pallas", True
+  now.model.tokens.conv3d = "stacked2d"
   with caplog.at_level(logging.INFO, logger="vdp_jax.train"):
     train.check_same_model(ml_collections.ConfigDict(saved.to_dict()), now, "run/checkpoints/4")
   switched = [r.getMessage() for r in caplog.records if "another implementation" in r.getMessage()]
-  assert len(switched) == 3 and any("model.tokens.pooling: 'xla' -> 'pallas'" in m for m in switched)
+  assert len(switched) == 4 and any("model.tokens.pooling: 'xla' -> 'pallas'" in m for m in switched)
+  assert any("model.tokens.conv3d: 'xla' -> 'stacked2d'" in m for m in switched)
   now.model.decoder.width = 32
   with pytest.raises(checkpoint.ResumeError, match=r"fields \(saved -> now\): model.decoder.width: 64 -> 32\. "):
     train.check_same_model(ml_collections.ConfigDict(saved.to_dict()), now, "run/checkpoints/4")

@@ -15,8 +15,9 @@ from vdp_jax import workspaces
 
 
 # Model fields that choose how the model is computed, not what it computes: the same parameters
-# and the same values (tests/test_deformable_pallas.py, tests/test_token_pooling.py), so a run may
-# resume with another choice, e.g. continue on a GPU with the Pallas kernels.
+# and the same values (tests/test_deformable_pallas.py, tests/test_token_pooling.py,
+# tests/test_tokens.py), so a run may resume with another choice, e.g. continue on a GPU with the
+# Pallas kernels, or on a GPU with cuDNN's 3D convolutions after CPU training.
 IMPLEMENTATION_FIELDS = (
   "model.volume.sampler",
   "model.volume.remat",
